@@ -1,0 +1,185 @@
+//! The Kalman filter's predict and update steps (paper eqs. 3–4) on a state-and-covariance value.
+//!
+//! The update factors the innovation covariance S = C P⁻ Cᵀ + R by Cholesky (never inverts it)
+//! and uses the Joseph form P = (I − K C) P⁻ (I − K C)ᵀ + K R Kᵀ, symmetrised, so P stays
+//! symmetric and positive semi-definite even when K is computed with rounding error.
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::discretize::Discrete;
+use crate::model::SystemMatrices;
+
+/// ln(2π).
+pub const LN_2PI: f64 = 1.837_877_066_409_345_5;
+
+/// A Gaussian state estimate: mean and covariance travel together.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gaussian {
+    /// Mean, n.
+    pub x: DVector<f64>,
+    /// Covariance, n×n.
+    pub p: DMatrix<f64>,
+}
+
+impl Gaussian {
+    /// A Gaussian with the given mean and covariance.
+    pub fn new(x: DVector<f64>, p: DMatrix<f64>) -> Self {
+        Gaussian { x, p }
+    }
+
+    /// The marginal variances (diagonal of P).
+    pub fn variances(&self) -> Vec<f64> {
+        self.p.diagonal().iter().copied().collect()
+    }
+}
+
+/// Why an update step could not be made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum FilterError {
+    /// The innovation covariance S is not positive definite (or not finite).
+    #[error("innovation covariance S is not positive definite")]
+    NotPositiveDefinite,
+    /// A non-finite value appeared in the state, the covariance or the innovation.
+    #[error("non-finite value in the filter")]
+    NonFinite,
+}
+
+/// The result of one measurement update.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UpdateTerm {
+    /// This sample's contribution to the negative log-likelihood:
+    /// ½ rᵀ S⁻¹ r + ½ ln det S + (r/2) ln 2π.
+    pub nll: f64,
+}
+
+/// Time update: x⁻ = Φ x + Γ u, P⁻ = Φ P Φᵀ + Qd (symmetrised), in place.
+pub fn predict(state: &mut Gaussian, d: &Discrete, u: &[f64]) {
+    let mut x = &d.phi * &state.x;
+    if !u.is_empty() {
+        x.gemv(1.0, &d.gamma, &DVector::from_column_slice(u), 1.0);
+    }
+    state.x = x;
+    let mut p = &d.phi * &state.p * d.phi.transpose() + &d.qd;
+    symmetrise(&mut p);
+    state.p = p;
+}
+
+/// Measurement update with y = C x + D u + v, v ~ N(0, R), in place; returns the NLL term.
+pub fn update(
+    state: &mut Gaussian,
+    sys: &SystemMatrices,
+    y: &[f64],
+    u: &[f64],
+) -> Result<UpdateTerm, FilterError> {
+    let r_dim = y.len();
+    // Innovation r = y − C x⁻ − D u.
+    let mut innovation = DVector::from_column_slice(y) - &sys.c * &state.x;
+    if !u.is_empty() {
+        innovation.gemv(-1.0, &sys.d, &DVector::from_column_slice(u), 1.0);
+    }
+    if !innovation.iter().all(|v| v.is_finite()) {
+        return Err(FilterError::NonFinite);
+    }
+    let pct = &state.p * sys.c.transpose(); // P⁻ Cᵀ, n×r
+    let s = &sys.c * &pct + &sys.r;
+    let chol = s
+        .clone()
+        .cholesky()
+        .ok_or(FilterError::NotPositiveDefinite)?;
+    let ln_det: f64 = 2.0
+        * chol
+            .l_dirty()
+            .diagonal()
+            .iter()
+            .map(|v| v.ln())
+            .sum::<f64>();
+    let s_inv_r = chol.solve(&innovation);
+    let mahal = innovation.dot(&s_inv_r);
+    let nll = 0.5 * mahal + 0.5 * ln_det + 0.5 * r_dim as f64 * LN_2PI;
+    if !nll.is_finite() {
+        return Err(FilterError::NonFinite);
+    }
+    // K = P⁻ Cᵀ S⁻¹, from Kᵀ = S⁻¹ (C P⁻).
+    let k = chol.solve(&pct.transpose()).transpose();
+    state.x += &k * innovation;
+    let n = state.x.len();
+    let ikc = DMatrix::identity(n, n) - &k * &sys.c;
+    let mut p = &ikc * &state.p * ikc.transpose() + &k * &sys.r * k.transpose();
+    symmetrise(&mut p);
+    state.p = p;
+    Ok(UpdateTerm { nll })
+}
+
+/// Replaces P by (P + Pᵀ)/2.
+pub fn symmetrise(p: &mut DMatrix<f64>) {
+    let n = p.nrows();
+    for i in 0..n {
+        for j in 0..i {
+            let v = 0.5 * (p[(i, j)] + p[(j, i)]);
+            p[(i, j)] = v;
+            p[(j, i)] = v;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scalar_sys(r: f64) -> SystemMatrices {
+        SystemMatrices {
+            a: DMatrix::from_element(1, 1, -1.0),
+            b: DMatrix::zeros(1, 0),
+            g: DMatrix::from_element(1, 1, 1.0),
+            c: DMatrix::from_element(1, 1, 1.0),
+            d: DMatrix::zeros(1, 0),
+            r: DMatrix::from_element(1, 1, r),
+        }
+    }
+
+    #[test]
+    fn scalar_update_matches_closed_form() {
+        let (p, r, x, y) = (2.0, 0.5, 1.0, 3.0);
+        let mut g = Gaussian::new(DVector::from_element(1, x), DMatrix::from_element(1, 1, p));
+        let term = update(&mut g, &scalar_sys(r), &[y], &[]).unwrap();
+        let s = p + r;
+        let k = p / s;
+        assert!((g.x[0] - (x + k * (y - x))).abs() < 1e-15);
+        assert!((g.p[(0, 0)] - (1.0 - k) * p).abs() < 1e-15);
+        let nll = 0.5 * (y - x).powi(2) / s + 0.5 * s.ln() + 0.5 * LN_2PI;
+        assert!((term.nll - nll).abs() < 1e-15);
+    }
+
+    #[test]
+    fn joseph_update_keeps_covariance_symmetric_positive() {
+        let sys = SystemMatrices {
+            a: DMatrix::zeros(3, 3),
+            b: DMatrix::zeros(3, 0),
+            g: DMatrix::zeros(3, 1),
+            c: DMatrix::from_row_slice(2, 3, &[1.0, 0.0, 1.0, 0.0, 260.6, 0.0]),
+            d: DMatrix::zeros(2, 0),
+            r: DMatrix::from_diagonal_element(2, 2, 1e-12),
+        };
+        let p =
+            DMatrix::from_row_slice(3, 3, &[1e-4, 1e-6, 0.0, 1e-6, 1e-4, 2e-6, 0.0, 2e-6, 1e-4]);
+        let mut g = Gaussian::new(DVector::zeros(3), p);
+        for _ in 0..50 {
+            update(&mut g, &sys, &[1e-3, 2e-3], &[]).unwrap();
+        }
+        assert_eq!(g.p, g.p.transpose());
+        let eig = g.p.clone().symmetric_eigen().eigenvalues;
+        assert!(eig.iter().all(|&v| v > -1e-18), "{eig}");
+    }
+
+    #[test]
+    fn non_positive_s_is_reported() {
+        let mut g = Gaussian::new(DVector::zeros(1), DMatrix::from_element(1, 1, 0.0));
+        let e = update(&mut g, &scalar_sys(0.0), &[1.0], &[]).unwrap_err();
+        assert_eq!(e, FilterError::NotPositiveDefinite);
+        let mut g = Gaussian::new(DVector::zeros(1), DMatrix::from_element(1, 1, 1.0));
+        assert_eq!(
+            update(&mut g, &scalar_sys(1.0), &[f64::NAN], &[]).unwrap_err(),
+            FilterError::NonFinite
+        );
+    }
+}
