@@ -1,0 +1,340 @@
+//! The fault decision (paper §3.3, SPEC §3), per parameter, with persistence.
+//!
+//! Each window yields, per parameter, whether its test fires. A parameter's flag becomes active
+//! after `persistence` consecutive firing windows and clears after as many quiet windows; the
+//! stream's fault is active while any parameter's flag is. Methods:
+//! - `threshold` (the paper): |p̂ − p_nom| / |p_nom| > threshold, or p̂ moved by more than
+//!   threshold relative to the mean of its last N estimates;
+//! - `wald`: |p̂ − p_nom| / std(p̂) > z_{1−α/2};
+//! - `lrt`: the joint likelihood ratio 2·(NLL(p_nom) − NLL(p̂)) > χ²_k(1 − α) raises the stream's
+//!   fault; the Wald statistics name the parameters.
+
+use std::collections::VecDeque;
+use std::fmt;
+use std::str::FromStr;
+
+use statrs::distribution::{ChiSquared, ContinuousCDF, Normal};
+
+/// Which test decides that a parameter deviates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// The paper's relative threshold on p̂ (against nominal and against recent history).
+    #[default]
+    Threshold,
+    /// Wald test of p̂ against nominal with the fit's standard error.
+    Wald,
+    /// Joint likelihood-ratio test of the nominal point; Wald tests name the parameters.
+    Lrt,
+}
+
+impl FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "threshold" => Ok(Method::Threshold),
+            "wald" => Ok(Method::Wald),
+            "lrt" => Ok(Method::Lrt),
+            _ => Err(format!(
+                "unknown detection method {s:?} (expected threshold, wald or lrt)"
+            )),
+        }
+    }
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Method::Threshold => "threshold",
+            Method::Wald => "wald",
+            Method::Lrt => "lrt",
+        })
+    }
+}
+
+/// Settings of the decision.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectConfig {
+    /// The test.
+    pub method: Method,
+    /// Relative band of the threshold rule (0.10 = 10 %).
+    pub threshold: f64,
+    /// Per-window false-alarm rate of the calibrated tests.
+    pub alpha: f64,
+    /// Consecutive windows a test must fire (or be quiet) to raise (or clear) a flag.
+    pub persistence: usize,
+    /// History length of the threshold rule's "moved" criterion (the window N by default).
+    pub history: usize,
+}
+
+impl Default for DetectConfig {
+    fn default() -> Self {
+        DetectConfig {
+            method: Method::Threshold,
+            threshold: 0.10,
+            alpha: 1e-3,
+            persistence: 1,
+            history: 30,
+        }
+    }
+}
+
+/// What the decision needs from one window's fit.
+#[derive(Debug, Clone, Copy)]
+pub struct WindowEvidence<'a> {
+    /// Sample time of the window's newest measurement.
+    pub t: f64,
+    /// The estimate p̂.
+    pub estimate: &'a [f64],
+    /// Standard errors of p̂ (None where unavailable).
+    pub std: &'a [Option<f64>],
+    /// Nominal parameter values.
+    pub nominal: &'a [f64],
+    /// NLL at p̂ and at the nominal point, when the method needs them.
+    pub nll: Option<(f64, f64)>,
+}
+
+/// The decision after a window.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct FaultStatus {
+    /// Whether the stream's fault is active.
+    pub active: bool,
+    /// When it became active (sample time), while it is.
+    pub since: Option<f64>,
+    /// Per parameter: whether its flag is active.
+    pub deviating: Vec<bool>,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Flag {
+    active: bool,
+    fired_run: usize,
+    quiet_run: usize,
+}
+
+impl Flag {
+    fn observe(&mut self, fired: bool, persistence: usize) {
+        if fired {
+            self.fired_run += 1;
+            self.quiet_run = 0;
+            if self.fired_run >= persistence {
+                self.active = true;
+            }
+        } else {
+            self.quiet_run += 1;
+            self.fired_run = 0;
+            if self.quiet_run >= persistence {
+                self.active = false;
+            }
+        }
+    }
+}
+
+/// The per-stream decision state.
+#[derive(Debug, Clone)]
+pub struct Detector {
+    cfg: DetectConfig,
+    flags: Vec<Flag>,
+    stream_flag: Flag,
+    history: VecDeque<Vec<f64>>,
+    since: Option<f64>,
+    z_crit: f64,
+    chi2_crit: f64,
+}
+
+impl Detector {
+    /// A detector for `k` parameters.
+    pub fn new(cfg: DetectConfig, k: usize) -> Self {
+        let alpha = cfg.alpha.clamp(1e-15, 0.5);
+        let z_crit = Normal::standard().inverse_cdf(1.0 - alpha / 2.0);
+        let chi2_crit = ChiSquared::new(k.max(1) as f64)
+            .map(|c| c.inverse_cdf(1.0 - alpha))
+            .unwrap_or(f64::INFINITY);
+        Detector {
+            flags: vec![Flag::default(); k],
+            stream_flag: Flag::default(),
+            history: VecDeque::with_capacity(cfg.history + 1),
+            since: None,
+            z_crit,
+            chi2_crit,
+            cfg,
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &DetectConfig {
+        &self.cfg
+    }
+
+    /// Whether the method needs NLL(p_nominal) besides NLL(p̂).
+    pub fn needs_nominal_nll(&self) -> bool {
+        self.cfg.method == Method::Lrt
+    }
+
+    /// The Wald critical value z_{1−α/2}.
+    pub fn z_critical(&self) -> f64 {
+        self.z_crit
+    }
+
+    /// The status without a new window (before the first fit, or after a failed one).
+    pub fn status(&self) -> FaultStatus {
+        FaultStatus {
+            active: self.since.is_some(),
+            since: self.since,
+            deviating: self.flags.iter().map(|f| f.active).collect(),
+        }
+    }
+
+    /// Per-parameter firing of the method's parameter test on this window.
+    fn fires(&self, ev: &WindowEvidence<'_>) -> Vec<bool> {
+        let k = self.flags.len();
+        (0..k)
+            .map(|i| {
+                let (p, nom) = (ev.estimate[i], ev.nominal[i]);
+                match self.cfg.method {
+                    Method::Threshold => {
+                        let scale = nom.abs().max(f64::MIN_POSITIVE);
+                        let off_nominal = (p - nom).abs() / scale > self.cfg.threshold;
+                        let moved = if self.history.is_empty() {
+                            false
+                        } else {
+                            let mean = self.history.iter().map(|h| h[i]).sum::<f64>()
+                                / self.history.len() as f64;
+                            (p - mean).abs() / mean.abs().max(f64::MIN_POSITIVE)
+                                > self.cfg.threshold
+                        };
+                        off_nominal || moved
+                    }
+                    Method::Wald | Method::Lrt => match ev.std[i] {
+                        Some(s) if s > 0.0 => (p - nom).abs() / s > self.z_crit,
+                        _ => false,
+                    },
+                }
+            })
+            .collect()
+    }
+
+    /// Takes one window's evidence and returns the decision.
+    pub fn observe(&mut self, ev: WindowEvidence<'_>) -> FaultStatus {
+        let fired = self.fires(&ev);
+        let persistence = self.cfg.persistence.max(1);
+        for (flag, &f) in self.flags.iter_mut().zip(&fired) {
+            flag.observe(f, persistence);
+        }
+        let stream_active = match self.cfg.method {
+            Method::Lrt => {
+                let joint = ev
+                    .nll
+                    .is_some_and(|(hat, nom)| 2.0 * (nom - hat) > self.chi2_crit);
+                self.stream_flag.observe(joint, persistence);
+                self.stream_flag.active
+            }
+            _ => self.flags.iter().any(|f| f.active),
+        };
+        if stream_active {
+            self.since.get_or_insert(ev.t);
+        } else {
+            self.since = None;
+        }
+        if self.cfg.method == Method::Threshold {
+            self.history.push_back(ev.estimate.to_vec());
+            while self.history.len() > self.cfg.history.max(1) {
+                self.history.pop_front();
+            }
+        }
+        self.status()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ev<'a>(t: f64, p: &'a [f64], std: &'a [Option<f64>], nom: &'a [f64]) -> WindowEvidence<'a> {
+        WindowEvidence {
+            t,
+            estimate: p,
+            std,
+            nominal: nom,
+            nll: None,
+        }
+    }
+
+    #[test]
+    fn threshold_rule_against_nominal_and_history() {
+        let mut d = Detector::new(
+            DetectConfig {
+                history: 3,
+                ..Default::default()
+            },
+            2,
+        );
+        let nom = [1.0, 1.0];
+        let s = [None, None];
+        assert!(!d.observe(ev(0.0, &[1.05, 0.95], &s, &nom)).active);
+        let st = d.observe(ev(0.1, &[1.11, 1.0], &s, &nom));
+        assert!(st.active && st.deviating == vec![true, false] && st.since == Some(0.1));
+        // Back inside the band and close to the history mean: clears.
+        d.observe(ev(0.2, &[1.06, 1.0], &s, &nom));
+        let st = d.observe(ev(0.3, &[1.06, 1.0], &s, &nom));
+        assert!(!st.active && st.since.is_none(), "{st:?}");
+        // Inside the nominal band but a jump against history (mean 1.06 → 0.91 is −14 %).
+        let st = d.observe(ev(0.4, &[0.91, 1.0], &s, &nom));
+        assert!(st.active && st.deviating[0]);
+    }
+
+    #[test]
+    fn persistence_delays_raise_and_clear() {
+        let cfg = DetectConfig {
+            persistence: 3,
+            ..Default::default()
+        };
+        let mut d = Detector::new(cfg, 1);
+        let (nom, s) = ([1.0], [None]);
+        let seq = [1.5, 1.5, 1.5, 1.0, 1.0, 1.0];
+        let active: Vec<bool> = seq
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| d.observe(ev(i as f64, &[p], &s, &nom)).active)
+            .collect();
+        assert_eq!(active, vec![false, false, true, true, true, false]);
+    }
+
+    #[test]
+    fn wald_uses_the_normal_quantile() {
+        let cfg = DetectConfig {
+            method: Method::Wald,
+            alpha: 0.05,
+            ..Default::default()
+        };
+        let mut d = Detector::new(cfg, 1);
+        assert!((d.z_critical() - 1.959963984540054).abs() < 1e-9);
+        assert!(!d.observe(ev(0.0, &[1.19], &[Some(0.1)], &[1.0])).active);
+        assert!(d.observe(ev(0.1, &[1.21], &[Some(0.1)], &[1.0])).active);
+        // No standard error: the test cannot fire.
+        let mut d = Detector::new(
+            DetectConfig {
+                method: Method::Wald,
+                ..Default::default()
+            },
+            1,
+        );
+        assert!(!d.observe(ev(0.0, &[9.0], &[None], &[1.0])).active);
+    }
+
+    #[test]
+    fn lrt_uses_the_chi_square_quantile() {
+        let cfg = DetectConfig {
+            method: Method::Lrt,
+            alpha: 0.05,
+            ..Default::default()
+        };
+        let mut d = Detector::new(cfg, 2);
+        // χ²₂(0.95) = 5.991.
+        let mut e = ev(0.0, &[1.0, 1.0], &[None, None], &[1.0, 1.0]);
+        e.nll = Some((-100.0, -100.0 + 5.99 / 2.0));
+        assert!(!d.observe(e).active);
+        e.nll = Some((-100.0, -100.0 + 6.0 / 2.0));
+        assert!(d.observe(e).active);
+    }
+}

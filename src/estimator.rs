@@ -1,0 +1,635 @@
+//! One stream's KF-ML estimator: the sliding window, the running filter, the window prior, the
+//! warm-started fit, the smoother and the decision — one [`Estimate`] per accepted measurement.
+//!
+//! Per measurement k (paper §3.5):
+//! 1. once N measurements are in, fit p̂ on the window [k−N+1, k] from the previous p̂;
+//! 2. run the smoother over the window with p̂ and take the filtered state at k;
+//! 3. decide on a fault;
+//! 4. advance the running filter (the filter over the whole stream) to k with the latest p̂.
+//!
+//! Before the first N measurements there is no fit: p̂ is the initial guess and the state comes
+//! from the running filter.
+
+use std::collections::VecDeque;
+use std::fmt;
+use std::str::FromStr;
+use std::sync::Arc;
+
+use indexmap::IndexMap;
+use nalgebra::DVector;
+
+use crate::detect::{DetectConfig, Detector, FaultStatus, WindowEvidence};
+use crate::discretize::{dt_key, Discrete, Discretizer};
+use crate::filter::{self, Gaussian};
+use crate::fit::{fit_window, FitOptions, FitResult};
+use crate::likelihood::{Span, Trace, WindowLikelihood, WindowPrior};
+use crate::model::{Model, SystemMatrices};
+use crate::smoother;
+use crate::wire::{Estimate, FaultSummary, FitInfo, Smoothed, StateEstimate, WindowInfo};
+
+/// Where the window filter's prior comes from (SPEC §3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PriorMode {
+    /// The paper: the running filter's state just before the window, made with older estimates.
+    Running,
+    /// Consistent with the candidate p: the filter starts a lead-in before the window from the
+    /// running filter's state with its covariance inflated and runs with the candidate throughout.
+    #[default]
+    Refilter,
+}
+
+impl FromStr for PriorMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "running" => Ok(PriorMode::Running),
+            "refilter" => Ok(PriorMode::Refilter),
+            _ => Err(format!(
+                "unknown prior {s:?} (expected running or refilter)"
+            )),
+        }
+    }
+}
+
+impl fmt::Display for PriorMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            PriorMode::Running => "running",
+            PriorMode::Refilter => "refilter",
+        })
+    }
+}
+
+/// Settings of one stream's estimator.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimatorConfig {
+    /// Window length N (measurements).
+    pub window: usize,
+    /// The window prior.
+    pub prior: PriorMode,
+    /// Lead-in L of the `refilter` prior (None: L = N).
+    pub lead_in: Option<usize>,
+    /// Factor on the running filter's covariance where the `refilter` lead-in starts.
+    pub inflate: f64,
+    /// Optimiser settings.
+    pub fit: FitOptions,
+    /// Decision settings.
+    pub detect: DetectConfig,
+    /// Whether to publish the RTS-smoothed window.
+    pub smooth: bool,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        EstimatorConfig {
+            window: 30,
+            prior: PriorMode::Refilter,
+            lead_in: None,
+            inflate: 10.0,
+            fit: FitOptions::default(),
+            detect: DetectConfig::default(),
+            smooth: true,
+        }
+    }
+}
+
+impl EstimatorConfig {
+    /// The lead-in length actually used.
+    pub fn lead_in_len(&self) -> usize {
+        match self.prior {
+            PriorMode::Running => 0,
+            PriorMode::Refilter => self.lead_in.unwrap_or(self.window),
+        }
+    }
+}
+
+/// Why a sample was not accepted. Nothing in the estimator changes when one is rejected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SampleError {
+    /// The input vector has the wrong length.
+    #[error("input has {found} entries, the model has {expected} inputs")]
+    InputDimension {
+        /// Found.
+        found: usize,
+        /// The model's m.
+        expected: usize,
+    },
+    /// The measurement vector has the wrong length.
+    #[error("measurement has {found} entries, the model has {expected} outputs")]
+    OutputDimension {
+        /// Found.
+        found: usize,
+        /// The model's r.
+        expected: usize,
+    },
+    /// A value is NaN or infinite.
+    #[error("non-finite value in {0}")]
+    NonFinite(&'static str),
+    /// The time is not after the last accepted sample's.
+    #[error("t = {t} is not after the last accepted t = {last}")]
+    TimeOrder {
+        /// This sample's time.
+        t: f64,
+        /// The last accepted time.
+        last: f64,
+    },
+}
+
+/// One accepted sample in the ring buffer, with the running filter's estimate at it.
+#[derive(Debug, Clone)]
+struct Slot {
+    t: f64,
+    u: Vec<f64>,
+    y: Vec<f64>,
+    /// Running filter's filtered estimate at t.
+    filtered: Gaussian,
+}
+
+/// One stream's estimator.
+#[derive(Debug, Clone)]
+pub struct Estimator {
+    stream: String,
+    model: Arc<Model>,
+    cfg: EstimatorConfig,
+    buffer: VecDeque<Slot>,
+    seq: u64,
+    p_hat: Vec<f64>,
+    std: Vec<Option<f64>>,
+    inv_hessian_z: Option<Vec<Vec<f64>>>,
+    lik: WindowLikelihood,
+    detector: Detector,
+    running: RunningFilter,
+    fault: FaultStatus,
+    // Scratch for the contiguous span of a fit.
+    t_buf: Vec<f64>,
+    u_buf: Vec<f64>,
+    y_buf: Vec<f64>,
+    trace: Trace,
+    failed_fits: u64,
+}
+
+/// The filter over the whole stream, with the latest estimate.
+#[derive(Debug, Clone)]
+struct RunningFilter {
+    discretizer: Discretizer,
+    sys: SystemMatrices,
+    disc: Discrete,
+    scratch: Vec<f64>,
+}
+
+impl Estimator {
+    /// A new estimator for stream `stream` of `model`.
+    pub fn new(stream: &str, model: Arc<Model>, mut cfg: EstimatorConfig) -> Self {
+        cfg.window = cfg.window.max(1);
+        let k = model.n_params();
+        let mut detect = cfg.detect.clone();
+        detect.history = detect.history.max(1);
+        let sys = model.matrices(&model.initial());
+        Estimator {
+            stream: stream.to_string(),
+            lik: WindowLikelihood::new(&model),
+            detector: Detector::new(detect, k),
+            running: RunningFilter {
+                discretizer: Discretizer::new(!model.dependence().a),
+                disc: Discrete::zeros(model.n(), model.m()),
+                sys,
+                scratch: vec![],
+            },
+            p_hat: model.initial(),
+            std: vec![None; k],
+            inv_hessian_z: None,
+            buffer: VecDeque::with_capacity(cfg.window + cfg.lead_in_len() + 2),
+            seq: 0,
+            fault: FaultStatus {
+                deviating: vec![false; k],
+                ..Default::default()
+            },
+            t_buf: vec![],
+            u_buf: vec![],
+            y_buf: vec![],
+            trace: Trace::default(),
+            failed_fits: 0,
+            model,
+            cfg,
+        }
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Arc<Model> {
+        &self.model
+    }
+    /// The settings.
+    pub fn config(&self) -> &EstimatorConfig {
+        &self.cfg
+    }
+    /// The stream id.
+    pub fn stream(&self) -> &str {
+        &self.stream
+    }
+    /// Number of accepted measurements so far (the next estimate's `seq`).
+    pub fn accepted(&self) -> u64 {
+        self.seq
+    }
+    /// Number of fits that failed (the last good estimate was kept).
+    pub fn failed_fits(&self) -> u64 {
+        self.failed_fits
+    }
+    /// The current estimate p̂.
+    pub fn estimate(&self) -> &[f64] {
+        &self.p_hat
+    }
+    /// Time of the last accepted sample.
+    pub fn last_t(&self) -> Option<f64> {
+        self.buffer.back().map(|s| s.t)
+    }
+
+    /// Checks a sample without changing anything: dimensions, finiteness, time order.
+    pub fn check(&self, t: f64, u: &[f64], y: &[f64]) -> Result<(), SampleError> {
+        if u.len() != self.model.m() {
+            return Err(SampleError::InputDimension {
+                found: u.len(),
+                expected: self.model.m(),
+            });
+        }
+        if y.len() != self.model.r() {
+            return Err(SampleError::OutputDimension {
+                found: y.len(),
+                expected: self.model.r(),
+            });
+        }
+        if !t.is_finite() {
+            return Err(SampleError::NonFinite("t"));
+        }
+        if !u.iter().all(|v| v.is_finite()) {
+            return Err(SampleError::NonFinite("u"));
+        }
+        if !y.iter().all(|v| v.is_finite()) {
+            return Err(SampleError::NonFinite("y"));
+        }
+        if let Some(last) = self.last_t() {
+            // Intervals below the discretiser's resolution are the same instant.
+            if dt_key(t - last) <= 0 {
+                return Err(SampleError::TimeOrder { t, last });
+            }
+        }
+        Ok(())
+    }
+
+    /// Takes one measurement y at t with the input u in force at t (held until the next
+    /// sample) and returns its estimate. With `fit = false` the window fit is skipped (the
+    /// service does that when newer samples are already waiting) and p̂ is carried over.
+    pub fn step(
+        &mut self,
+        t: f64,
+        u: &[f64],
+        y: &[f64],
+        fit: bool,
+    ) -> Result<Estimate, SampleError> {
+        self.check(t, u, y)?;
+        let n_win = self.cfg.window;
+        let capacity = n_win + self.cfg.lead_in_len() + 1;
+        let placeholder = Gaussian::new(self.model.x0.clone(), self.model.p0.clone());
+        self.buffer.push_back(Slot {
+            t,
+            u: u.to_vec(),
+            y: y.to_vec(),
+            filtered: placeholder,
+        });
+        while self.buffer.len() > capacity {
+            self.buffer.pop_front();
+        }
+        let seq = self.seq;
+        self.seq += 1;
+
+        let full = seq + 1 >= n_win as u64;
+        let mut fit_info = None;
+        let mut window_state: Option<(Gaussian, Option<Smoothed>)> = None;
+        if full && fit {
+            let result = self.fit();
+            // Only a converged fit replaces the estimate; otherwise the last good one stays.
+            let accepted = result.converged;
+            if accepted {
+                self.p_hat.clone_from(&result.p);
+                self.std.clone_from(&result.std);
+                self.inv_hessian_z.clone_from(&result.inv_hessian_z);
+            } else {
+                self.failed_fits += 1;
+                self.inv_hessian_z = None;
+            }
+            let nll_hat = result.nll;
+            // The window filter at p̂: its state at t, the smoother and (for lrt) NLL(p_nominal).
+            window_state = self.window_pass();
+            let nll_nominal = if self.detector.needs_nominal_nll() {
+                self.nll_at(&self.model.nominal())
+            } else {
+                None
+            };
+            let ev = WindowEvidence {
+                t,
+                estimate: &self.p_hat,
+                std: &self.std,
+                nominal: &self
+                    .model
+                    .parameters
+                    .iter()
+                    .map(|p| p.nominal)
+                    .collect::<Vec<_>>(),
+                nll: nll_nominal.map(|nom| (nll_hat, nom)),
+            };
+            // A failed fit keeps the last decision: there is no new evidence.
+            if accepted {
+                self.fault = self.detector.observe(ev);
+            }
+            fit_info = Some(FitInfo {
+                nll: nll_hat.is_finite().then_some(nll_hat),
+                iterations: result.iterations,
+                evaluations: result.evaluations,
+                converged: result.converged,
+                micros: result.micros,
+                error: result.error,
+                skipped: false,
+            });
+        } else if full {
+            fit_info = Some(FitInfo {
+                nll: None,
+                iterations: 0,
+                evaluations: 0,
+                converged: false,
+                micros: 0,
+                error: None,
+                skipped: true,
+            });
+        }
+
+        let running = self.advance_running_filter();
+        let (state, smoothed) = window_state.unwrap_or((running, None));
+        let win_len = self.buffer.len().min(n_win);
+        let t_start = self.buffer[self.buffer.len() - win_len].t;
+        let names = self.model.parameter_names();
+        Ok(Estimate {
+            stream: self.stream.clone(),
+            t,
+            seq,
+            parameters: names
+                .iter()
+                .zip(&self.p_hat)
+                .map(|(n, v)| (n.to_string(), *v))
+                .collect::<IndexMap<_, _>>(),
+            std: names
+                .iter()
+                .zip(&self.std)
+                .map(|(n, v)| (n.to_string(), *v))
+                .collect(),
+            fault: FaultSummary {
+                active: self.fault.active,
+                since: self.fault.since,
+                parameters: names
+                    .iter()
+                    .zip(&self.fault.deviating)
+                    .filter(|(_, d)| **d)
+                    .map(|(n, _)| n.to_string())
+                    .collect(),
+            },
+            state: StateEstimate {
+                x: state.x.iter().copied().collect(),
+                var: state.variances(),
+            },
+            smoothed: if self.cfg.smooth { smoothed } else { None },
+            fit: fit_info,
+            window: WindowInfo {
+                len: win_len,
+                t_start,
+            },
+            input_held: false,
+        })
+    }
+
+    /// The current fault decision.
+    pub fn fault(&self) -> &FaultStatus {
+        &self.fault
+    }
+
+    /// Copies the filter span (lead-in + window) into the scratch buffers and builds the prior.
+    fn prepare(&mut self) -> (WindowPrior, usize) {
+        let n_win = self.cfg.window;
+        let len = self.buffer.len();
+        // The newest sample is in the buffer but the running filter has not reached it yet:
+        // slots [0, len−1) carry filtered estimates.
+        let lead = self.cfg.lead_in_len();
+        let total_seen = self.seq as usize; // samples accepted including the newest
+        let span_len = (n_win + lead).min(total_seen).min(len);
+        let start = len - span_len;
+        self.t_buf.clear();
+        self.u_buf.clear();
+        self.y_buf.clear();
+        for s in self.buffer.range(start..) {
+            self.t_buf.push(s.t);
+            self.u_buf.extend_from_slice(&s.u);
+            self.y_buf.extend_from_slice(&s.y);
+        }
+        let nll_from = span_len - n_win.min(span_len);
+        // The span starts at the stream's first sample when nothing was dropped before it.
+        let at_stream_start = total_seen == span_len;
+        let prior = if at_stream_start {
+            WindowPrior {
+                state: Gaussian::new(self.model.x0.clone(), self.model.p0.clone()),
+                predict_from: None,
+            }
+        } else {
+            let before = &self.buffer[start - 1];
+            let mut state = before.filtered.clone();
+            if self.cfg.prior == PriorMode::Refilter {
+                state.p *= self.cfg.inflate;
+            }
+            WindowPrior {
+                state,
+                predict_from: Some((before.t, DVector::from_column_slice(&before.u))),
+            }
+        };
+        (prior, nll_from)
+    }
+
+    fn fit(&mut self) -> FitResult {
+        let (prior, nll_from) = self.prepare();
+        let span = Span {
+            t: &self.t_buf,
+            u: &self.u_buf,
+            y: &self.y_buf,
+            nll_from,
+        };
+        fit_window(
+            &self.model,
+            &mut self.lik,
+            &prior,
+            span,
+            &self.p_hat,
+            self.inv_hessian_z.as_deref(),
+            &self.cfg.fit,
+        )
+    }
+
+    /// NLL of the current span at `p` (prepared by the last fit).
+    fn nll_at(&mut self, p: &[f64]) -> Option<f64> {
+        let (prior, nll_from) = self.prepare();
+        let span = Span {
+            t: &self.t_buf,
+            u: &self.u_buf,
+            y: &self.y_buf,
+            nll_from,
+        };
+        self.lik.nll(&self.model, p, &prior, span, None).ok()
+    }
+
+    /// The window filter at p̂: filtered state at the newest sample and the smoothed window.
+    fn window_pass(&mut self) -> Option<(Gaussian, Option<Smoothed>)> {
+        let (prior, nll_from) = self.prepare();
+        let span = Span {
+            t: &self.t_buf,
+            u: &self.u_buf,
+            y: &self.y_buf,
+            nll_from,
+        };
+        let p = self.p_hat.clone();
+        self.lik
+            .nll(&self.model, &p, &prior, span, Some(&mut self.trace))
+            .ok()?;
+        let last = self.trace.filtered.last()?.clone();
+        let smoothed = self.cfg.smooth.then(|| {
+            let sm = smoother::rts(&self.trace, nll_from);
+            Smoothed {
+                t: self.t_buf[nll_from..].to_vec(),
+                x: sm.iter().map(|g| g.x.iter().copied().collect()).collect(),
+            }
+        });
+        Some((last, smoothed))
+    }
+
+    /// Advances the running filter to the newest sample with p̂ and stores its estimate there.
+    fn advance_running_filter(&mut self) -> Gaussian {
+        let len = self.buffer.len();
+        let rf = &mut self.running;
+        self.model
+            .matrices_into(&self.p_hat, &mut rf.scratch, &mut rf.sys);
+        let mut state = if self.seq == 1 {
+            Gaussian::new(self.model.x0.clone(), self.model.p0.clone())
+        } else {
+            let prev = &self.buffer[len - 2];
+            let mut g = prev.filtered.clone();
+            let key = dt_key(self.buffer[len - 1].t - prev.t);
+            rf.discretizer.discretize_into(&rf.sys, key, &mut rf.disc);
+            filter::predict(&mut g, &rf.disc, &prev.u);
+            g
+        };
+        let newest = &self.buffer[len - 1];
+        let predicted = state.clone();
+        if filter::update(&mut state, &rf.sys, &newest.y, &newest.u).is_err() {
+            // Keep the prediction: a measurement the filter cannot use must not stop the stream.
+            state = predicted;
+        }
+        self.buffer[len - 1].filtered = state.clone();
+        state
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::DataSet;
+    use crate::testdata::{case_data, robot};
+
+    fn run(data: &DataSet, cfg: EstimatorConfig) -> Vec<Estimate> {
+        let model = Arc::new(robot());
+        let mut est = Estimator::new("test", model, cfg);
+        (0..data.len())
+            .map(|k| {
+                est.step(
+                    data.t[k],
+                    &data.u[k..k + 1],
+                    &data.y[2 * k..2 * k + 2],
+                    true,
+                )
+                .unwrap()
+            })
+            .collect()
+    }
+
+    /// Rows of the peer's sliding run: (θ̂, σ̂) at each M.
+    fn peer(case: &str) -> Vec<(f64, f64)> {
+        let text = match case {
+            "a" => include_str!("../tests/data/case_a_seed1.peer-results.csv"),
+            _ => include_str!("../tests/data/case_b_seed1.peer-results.csv"),
+        };
+        text.lines()
+            .skip(1)
+            .map(|l| {
+                let f: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+                (f[2], f[3])
+            })
+            .collect()
+    }
+
+    #[test]
+    fn running_prior_reproduces_the_peer_sliding_run() {
+        for (case, n) in [("a", 30), ("b", 10)] {
+            let cfg = EstimatorConfig {
+                window: n,
+                prior: PriorMode::Running,
+                ..Default::default()
+            };
+            let ests = run(&case_data(case), cfg);
+            let peer = peer(case);
+            let mut worst: (f64, usize) = (0.0, 0);
+            for (k, (e, (th, sg))) in ests.iter().zip(&peer).enumerate() {
+                if k < n - 1 {
+                    assert!(e.fit.is_none() && e.parameters["theta"] == 0.3);
+                    continue;
+                }
+                let d = ((e.parameters["theta"] / th - 1.0).abs())
+                    .max((e.parameters["sigma"] / sg - 1.0).abs());
+                if d > worst.0 {
+                    worst = (d, k);
+                }
+            }
+            eprintln!(
+                "case {case}: worst relative difference to the peer {:.2e} at M = {}",
+                worst.0, worst.1
+            );
+            assert!(worst.0 < 1e-3, "case {case}: {worst:?}");
+        }
+    }
+
+    #[test]
+    fn rejected_samples_change_nothing() {
+        let data = case_data("a");
+        let model = Arc::new(robot());
+        let mut a = Estimator::new("a", model.clone(), EstimatorConfig::default());
+        let mut b = Estimator::new("b", model, EstimatorConfig::default());
+        for k in 0..40 {
+            let (t, u, y) = (data.t[k], &data.u[k..k + 1], &data.y[2 * k..2 * k + 2]);
+            if k == 35 {
+                assert!(matches!(
+                    b.step(t, &[], y, true),
+                    Err(SampleError::InputDimension { .. })
+                ));
+                assert!(matches!(
+                    b.step(t, u, &[1.0], true),
+                    Err(SampleError::OutputDimension { .. })
+                ));
+                assert!(matches!(
+                    b.step(t, u, &[f64::NAN, 0.0], true),
+                    Err(SampleError::NonFinite("y"))
+                ));
+                assert!(matches!(
+                    b.step(data.t[k - 1], u, y, true),
+                    Err(SampleError::TimeOrder { .. })
+                ));
+            }
+            let ea = a.step(t, u, y, true).unwrap();
+            let eb = b.step(t, u, y, true).unwrap();
+            assert_eq!(ea.parameters, eb.parameters);
+            assert_eq!(ea.seq, eb.seq);
+            assert_eq!(ea.state, eb.state);
+        }
+    }
+}

@@ -1,0 +1,561 @@
+//! The window fit (paper eq. 6): minimise the window NLL with BFGS (argmin) over unconstrained
+//! coordinates z of the parameters, and standard errors from the NLL's Hessian at the optimum.
+//!
+//! The solver is a BFGS on argmin's [`Solver`] trait with argmin's Moré–Thuente line search and
+//! the safeguards argmin's own `BFGS` lacks (it divides by yᵀs unconditionally): the update is
+//! skipped when the curvature yᵀs is not positive, the inverse Hessian is reset when −H g is not
+//! a descent direction, and a failed line search ends the fit with its best point instead of an
+//! error.
+//!
+//! Each parameter is optimised in the transform of its domain (log for positive, logistic for an
+//! interval, see [`Domain`]), so every trial point is admissible. The gradient is a central
+//! difference in z. The inverse Hessian at the optimum warm-starts the next window's BFGS
+//! together with the estimate itself, so a fit on a window that moved by one sample usually takes
+//! a handful of iterations.
+
+use std::cell::{Cell, RefCell};
+use std::time::Instant;
+
+use argmin::core::{
+    CostFunction, Error as ArgminError, Executor, Gradient, IterState, LineSearch,
+    Problem as ArgminProblem, Solver, State, TerminationReason, TerminationStatus, KV,
+};
+use argmin::solver::linesearch::MoreThuenteLineSearch;
+use nalgebra::DMatrix;
+
+use crate::likelihood::{Span, WindowLikelihood, WindowPrior};
+use crate::model::{Domain, Model};
+
+/// Settings of the optimiser.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitOptions {
+    /// Maximum BFGS iterations per window.
+    pub max_iters: u64,
+    /// Convergence: Euclidean norm of the gradient in z below this.
+    pub tol_grad: f64,
+    /// Relative step of the central differences in z.
+    pub fd_step: f64,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        FitOptions {
+            max_iters: 100,
+            tol_grad: 1e-5,
+            fd_step: 1e-5,
+        }
+    }
+}
+
+/// The outcome of one window fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitResult {
+    /// The estimate p̂ (natural coordinates, parameter order).
+    pub p: Vec<f64>,
+    /// NLL at p̂.
+    pub nll: f64,
+    /// BFGS iterations.
+    pub iterations: u64,
+    /// NLL evaluations (filter passes), including those of gradients and the Hessian.
+    pub evaluations: u64,
+    /// Whether BFGS met its convergence test (not the iteration cap, not an error).
+    pub converged: bool,
+    /// Wall time of the fit, microseconds.
+    pub micros: u64,
+    /// Standard error of each p̂ᵢ, `None` where the Hessian is not positive definite there.
+    pub std: Vec<Option<f64>>,
+    /// Inverse Hessian in z at p̂, to warm-start the next fit.
+    pub inv_hessian_z: Option<Vec<Vec<f64>>>,
+    /// Why the fit failed, when it did.
+    pub error: Option<String>,
+}
+
+/// The fit problem handed to argmin: NLL over z. All references, so the line search can work
+/// on a copy and the solver keeps the original if it fails.
+#[derive(Clone, Copy)]
+struct Problem<'a> {
+    model: &'a Model,
+    lik: &'a RefCell<&'a mut WindowLikelihood>,
+    prior: &'a WindowPrior,
+    span: Span<'a>,
+    domains: &'a [Domain],
+    fd_step: f64,
+    evaluations: &'a Cell<u64>,
+}
+
+impl Problem<'_> {
+    fn to_p(&self, z: &[f64]) -> Vec<f64> {
+        z.iter()
+            .zip(self.domains)
+            .map(|(&z, d)| d.from_unconstrained(z))
+            .collect()
+    }
+
+    fn nll_z(&self, z: &[f64]) -> Result<f64, ArgminError> {
+        self.evaluations.set(self.evaluations.get() + 1);
+        let p = self.to_p(z);
+        self.lik
+            .borrow_mut()
+            .nll(self.model, &p, self.prior, self.span, None)
+            .map_err(|e| ArgminError::msg(format!("NLL at p = {p:?}: {e}")))
+    }
+
+    /// The NLL as the line search sees it: an infeasible point (the filter failed there) is a
+    /// large finite cost, so the search backs off instead of aborting.
+    fn cost_or_penalty(&self, z: &[f64]) -> f64 {
+        self.nll_z(z).unwrap_or(INFEASIBLE)
+    }
+
+    fn step(&self, z: f64) -> f64 {
+        self.fd_step * z.abs().max(1.0)
+    }
+
+    fn grad_z(&self, z: &[f64]) -> Result<Vec<f64>, ArgminError> {
+        let mut g = vec![0.0; z.len()];
+        let mut zz = z.to_vec();
+        for i in 0..z.len() {
+            let h = self.step(z[i]);
+            zz[i] = z[i] + h;
+            let fp = self.nll_z(&zz)?;
+            zz[i] = z[i] - h;
+            let fm = self.nll_z(&zz)?;
+            zz[i] = z[i];
+            g[i] = (fp - fm) / (2.0 * h);
+        }
+        Ok(g)
+    }
+
+    /// Hessian in z by central differences of the NLL (f0 = NLL at z).
+    fn hessian_z(&self, z: &[f64], f0: f64) -> Result<DMatrix<f64>, ArgminError> {
+        let k = z.len();
+        let mut h = DMatrix::zeros(k, k);
+        let mut zz = z.to_vec();
+        // A larger step than the gradient's: second differences lose twice the digits.
+        let hs: Vec<f64> = z.iter().map(|&zi| 1e-4 * zi.abs().max(1.0)).collect();
+        for i in 0..k {
+            zz[i] = z[i] + hs[i];
+            let fp = self.nll_z(&zz)?;
+            zz[i] = z[i] - hs[i];
+            let fm = self.nll_z(&zz)?;
+            zz[i] = z[i];
+            h[(i, i)] = (fp - 2.0 * f0 + fm) / (hs[i] * hs[i]);
+            for j in 0..i {
+                let mut f = [0.0; 4];
+                for (n, (si, sj)) in [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)]
+                    .iter()
+                    .enumerate()
+                {
+                    zz[i] = z[i] + si * hs[i];
+                    zz[j] = z[j] + sj * hs[j];
+                    f[n] = self.nll_z(&zz)?;
+                }
+                zz[i] = z[i];
+                zz[j] = z[j];
+                let v = (f[0] - f[1] - f[2] + f[3]) / (4.0 * hs[i] * hs[j]);
+                h[(i, j)] = v;
+                h[(j, i)] = v;
+            }
+        }
+        Ok(h)
+    }
+}
+
+/// Cost of a point where the filter fails (S not positive definite, non-finite values).
+const INFEASIBLE: f64 = 1e100;
+
+impl CostFunction for Problem<'_> {
+    type Param = Vec<f64>;
+    type Output = f64;
+    fn cost(&self, z: &Self::Param) -> Result<f64, ArgminError> {
+        Ok(self.cost_or_penalty(z))
+    }
+}
+
+impl Gradient for Problem<'_> {
+    type Param = Vec<f64>;
+    type Gradient = Vec<f64>;
+    fn gradient(&self, z: &Self::Param) -> Result<Vec<f64>, ArgminError> {
+        // At an infeasible point there is no gradient; zero makes the line search reject it.
+        Ok(self.grad_z(z).unwrap_or_else(|_| vec![0.0; z.len()]))
+    }
+}
+
+/// argmin's iteration state for this solver: parameters, gradient and inverse Hessian as vectors.
+type BfgsState = IterState<Vec<f64>, Vec<f64>, (), Vec<Vec<f64>>, (), f64>;
+
+/// BFGS with curvature safeguards, on argmin's [`Solver`] trait.
+#[derive(Clone)]
+struct SafeBfgs {
+    linesearch: MoreThuenteLineSearch<Vec<f64>, Vec<f64>, f64>,
+    tol_grad: f64,
+    /// Set when the line search could not improve the cost: the fit ends there.
+    stalled: bool,
+}
+
+fn mat_vec(h: &[Vec<f64>], g: &[f64]) -> Vec<f64> {
+    h.iter()
+        .map(|row| row.iter().zip(g).map(|(a, b)| a * b).sum())
+        .collect()
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn scaled_identity(k: usize, s: f64) -> Vec<Vec<f64>> {
+    (0..k)
+        .map(|i| (0..k).map(|j| if i == j { s } else { 0.0 }).collect())
+        .collect()
+}
+
+impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
+    fn name(&self) -> &str {
+        "BFGS (safeguarded)"
+    }
+
+    fn init(
+        &mut self,
+        problem: &mut ArgminProblem<Problem<'a>>,
+        state: BfgsState,
+    ) -> Result<(BfgsState, Option<KV>), ArgminError> {
+        let mut state = state;
+        let x = state
+            .take_param()
+            .ok_or_else(|| ArgminError::msg("no initial parameters"))?;
+        let cost = problem.cost(&x)?;
+        let grad = problem.gradient(&x)?;
+        Ok((state.param(x).cost(cost).gradient(grad), None))
+    }
+
+    fn next_iter(
+        &mut self,
+        problem: &mut ArgminProblem<Problem<'a>>,
+        state: BfgsState,
+    ) -> Result<(BfgsState, Option<KV>), ArgminError> {
+        let mut state = state;
+        let x = state
+            .take_param()
+            .ok_or_else(|| ArgminError::msg("no parameters in state"))?;
+        let g = state
+            .take_gradient()
+            .ok_or_else(|| ArgminError::msg("no gradient in state"))?;
+        let mut h = state
+            .take_inv_hessian()
+            .ok_or_else(|| ArgminError::msg("no inverse Hessian"))?;
+        let cost = state.get_cost();
+        let k = x.len();
+        let gnorm = dot(&g, &g).sqrt();
+        let mut d: Vec<f64> = mat_vec(&h, &g).into_iter().map(|v| -v).collect();
+        let slope = dot(&g, &d);
+        if !(slope < 0.0) || !slope.is_finite() {
+            // −H g is no descent direction: restart from steepest descent with a unit first step.
+            h = scaled_identity(k, 1.0 / gnorm.max(1e-300));
+            d = mat_vec(&h, &g).into_iter().map(|v| -v).collect();
+        }
+        self.linesearch.search_direction(d);
+        self.linesearch.initial_step_length(1.0)?;
+        let ls_problem = *problem
+            .problem
+            .as_ref()
+            .ok_or_else(|| ArgminError::msg("problem missing"))?;
+        let ls = Executor::new(ls_problem, self.linesearch.clone())
+            .configure(|c| c.param(x.clone()).gradient(g.clone()).cost(cost))
+            .ctrlc(false)
+            .run();
+        let Ok(mut ls) = ls else {
+            self.stalled = true;
+            return Ok((state.param(x).gradient(g).inv_hessian(h).cost(cost), None));
+        };
+        let x1 = ls.state.take_param().unwrap_or_else(|| x.clone());
+        let cost1 = ls.state.get_cost();
+        if !(cost1 < cost) {
+            self.stalled = true;
+            return Ok((state.param(x).gradient(g).inv_hessian(h).cost(cost), None));
+        }
+        let g1 = problem.gradient(&x1)?;
+        let s: Vec<f64> = x1.iter().zip(&x).map(|(a, b)| a - b).collect();
+        let y: Vec<f64> = g1.iter().zip(&g).map(|(a, b)| a - b).collect();
+        let ys = dot(&y, &s);
+        if ys > 1e-12 * dot(&y, &y).sqrt() * dot(&s, &s).sqrt() {
+            // H ← (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ, ρ = 1 / yᵀs.
+            let rho = 1.0 / ys;
+            let hy = mat_vec(&h, &y);
+            let yhy = dot(&y, &hy);
+            let mut h1 = h.clone();
+            for i in 0..k {
+                for j in 0..k {
+                    h1[i][j] += -rho * (hy[i] * s[j] + s[i] * hy[j])
+                        + (rho * rho * yhy + rho) * s[i] * s[j];
+                }
+            }
+            h = h1;
+        }
+        Ok((
+            state.param(x1).cost(cost1).gradient(g1).inv_hessian(h),
+            None,
+        ))
+    }
+
+    fn terminate(&mut self, state: &BfgsState) -> TerminationStatus {
+        let g = state
+            .get_gradient()
+            .map(|g| dot(g, g).sqrt())
+            .unwrap_or(f64::INFINITY);
+        if g < self.tol_grad {
+            return TerminationStatus::Terminated(TerminationReason::SolverConverged);
+        }
+        if self.stalled {
+            self.stalled = false;
+            // No further decrease possible: an optimum if the gradient is at its noise level.
+            return if g < 1e3 * self.tol_grad {
+                TerminationStatus::Terminated(TerminationReason::SolverConverged)
+            } else {
+                TerminationStatus::Terminated(TerminationReason::SolverExit(
+                    "line search made no progress".into(),
+                ))
+            };
+        }
+        TerminationStatus::NotTerminated
+    }
+}
+
+/// Second derivative d²p/dz² of a domain's transform, for the Hessian's change of coordinates.
+fn d2p_dz2(d: &Domain, z: f64) -> f64 {
+    match *d {
+        Domain::Real => 0.0,
+        Domain::Positive | Domain::Above(_) => z.exp(),
+        Domain::Below(_) => -z.exp(),
+        Domain::Interval(lo, hi) => {
+            let s = 1.0 / (1.0 + (-z).exp());
+            (hi - lo) * s * (1.0 - s) * (1.0 - 2.0 * s)
+        }
+    }
+}
+
+/// Standard errors and the inverse z-Hessian from the z-Hessian `hz` and z-gradient `gz` at p̂.
+fn uncertainty(
+    domains: &[Domain],
+    z: &[f64],
+    hz: &DMatrix<f64>,
+    gz: &[f64],
+) -> (Vec<Option<f64>>, Option<Vec<Vec<f64>>>) {
+    let k = z.len();
+    let jac: Vec<f64> = domains.iter().zip(z).map(|(d, &z)| d.dp_dz(z)).collect();
+    // NLL(z) = f(p(z)): H_z = J H_p J + diag(p''(z) ∂f/∂p), so H_p follows from H_z.
+    let mut hp = DMatrix::zeros(k, k);
+    for i in 0..k {
+        for j in 0..k {
+            let mut v = hz[(i, j)];
+            if i == j {
+                v -= d2p_dz2(&domains[i], z[i]) * gz[i] / jac[i];
+            }
+            hp[(i, j)] = v / (jac[i] * jac[j]);
+        }
+    }
+    let std = match hp.clone().cholesky() {
+        Some(ch) => {
+            let cov = ch.inverse();
+            (0..k)
+                .map(|i| Some(cov[(i, i)].sqrt()).filter(|s| s.is_finite()))
+                .collect()
+        }
+        None => vec![None; k],
+    };
+    let inv_hz = hz.clone().cholesky().map(|ch| {
+        let inv = ch.inverse();
+        (0..k)
+            .map(|i| (0..k).map(|j| inv[(i, j)]).collect())
+            .collect()
+    });
+    (std, inv_hz)
+}
+
+/// Fits the window: BFGS from `start` (natural coordinates), warm-started with `inv_hessian_z`
+/// when given; never panics — a failure is reported in [`FitResult::error`] with `p = start`.
+pub fn fit_window(
+    model: &Model,
+    lik: &mut WindowLikelihood,
+    prior: &WindowPrior,
+    span: Span<'_>,
+    start: &[f64],
+    inv_hessian_z: Option<&[Vec<f64>]>,
+    opts: &FitOptions,
+) -> FitResult {
+    let started = Instant::now();
+    let domains: Vec<Domain> = model.parameters.iter().map(|p| p.domain).collect();
+    let k = domains.len();
+    let z0: Vec<f64> = start
+        .iter()
+        .zip(&domains)
+        .map(|(&p, d)| d.to_unconstrained(p))
+        .collect();
+    let lik = RefCell::new(lik);
+    let evaluations = Cell::new(0);
+    let problem = Problem {
+        model,
+        lik: &lik,
+        prior,
+        span,
+        domains: &domains,
+        fd_step: opts.fd_step,
+        evaluations: &evaluations,
+    };
+    let fail = |problem: &Problem, msg: String| FitResult {
+        p: start.to_vec(),
+        nll: f64::NAN,
+        iterations: 0,
+        evaluations: problem.evaluations.get(),
+        converged: false,
+        micros: started.elapsed().as_micros() as u64,
+        std: vec![None; k],
+        inv_hessian_z: None,
+        error: Some(msg),
+    };
+
+    // Initial inverse Hessian: the previous window's, else from a difference Hessian at z0.
+    let h0: Vec<Vec<f64>> = match inv_hessian_z {
+        Some(h) if h.len() == k => h.to_vec(),
+        _ => {
+            let f0 = match problem.nll_z(&z0) {
+                Ok(f) => f,
+                Err(e) => return fail(&problem, e.to_string()),
+            };
+            let diag_fallback = |scale: f64| {
+                (0..k)
+                    .map(|i| (0..k).map(|j| if i == j { scale } else { 0.0 }).collect())
+                    .collect()
+            };
+            match problem.hessian_z(&z0, f0).ok().and_then(|h| h.cholesky()) {
+                Some(ch) => {
+                    let inv = ch.inverse();
+                    (0..k)
+                        .map(|i| (0..k).map(|j| inv[(i, j)]).collect())
+                        .collect()
+                }
+                None => diag_fallback(1e-3),
+            }
+        }
+    };
+
+    let solver = SafeBfgs {
+        linesearch: MoreThuenteLineSearch::new(),
+        tol_grad: opts.tol_grad,
+        stalled: false,
+    };
+    let run = Executor::new(problem, solver)
+        .configure(|s| {
+            s.param(z0.clone())
+                .inv_hessian(h0)
+                .max_iters(opts.max_iters)
+        })
+        .ctrlc(false)
+        .run();
+    let mut res = match run {
+        Ok(r) => r,
+        Err(e) => return fail(&problem, format!("optimiser failed: {e}")),
+    };
+    let state = &mut res.state;
+    let iterations = state.get_iter();
+    let converged = matches!(
+        state.get_termination_status(),
+        TerminationStatus::Terminated(TerminationReason::SolverConverged)
+    );
+    let reason = state.get_termination_status().clone();
+    let z_hat = state.take_best_param().or_else(|| state.take_param());
+    let nll = state.get_best_cost();
+    let Some(z_hat) = z_hat.filter(|z| z.iter().all(|v| v.is_finite())) else {
+        return fail(
+            &problem,
+            format!("optimiser returned no finite estimate ({reason:?})"),
+        );
+    };
+    if !(nll < INFEASIBLE) {
+        return fail(
+            &problem,
+            format!("non-finite NLL at the optimum ({reason:?})"),
+        );
+    }
+    let p = problem.to_p(&z_hat);
+    let (std, inv_h) = match (problem.hessian_z(&z_hat, nll), problem.grad_z(&z_hat)) {
+        (Ok(hz), Ok(gz)) => uncertainty(&domains, &z_hat, &hz, &gz),
+        _ => (vec![None; k], None),
+    };
+    let error = (!converged).then(|| format!("BFGS stopped without converging: {reason:?}"));
+    FitResult {
+        p,
+        nll,
+        iterations,
+        evaluations: evaluations.get(),
+        converged,
+        micros: started.elapsed().as_micros() as u64,
+        std,
+        inv_hessian_z: inv_h,
+        error,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::filter::Gaussian;
+    use crate::testdata::{case_data, robot};
+
+    #[test]
+    fn fits_the_first_window_of_case_a_near_the_peer() {
+        let model = robot();
+        let data = case_data("a");
+        let mut lik = WindowLikelihood::new(&model);
+        let prior = WindowPrior {
+            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
+            predict_from: None,
+        };
+        let span = Span {
+            t: &data.t[..30],
+            u: &data.u[..30],
+            y: &data.y[..60],
+            nll_from: 0,
+        };
+        let fit = fit_window(
+            &model,
+            &mut lik,
+            &prior,
+            span,
+            &model.initial(),
+            None,
+            &FitOptions::default(),
+        );
+        assert!(fit.converged, "{fit:?}");
+        // The peer's row M = 29 (results/case_a_seed1.csv).
+        let peer = [1.0119944030106494, 0.99454049173530823];
+        assert!((fit.p[0] / peer[0] - 1.0).abs() < 1e-5, "{:?}", fit.p);
+        assert!((fit.p[1] / peer[1] - 1.0).abs() < 1e-4, "{:?}", fit.p);
+        let std = fit.std.iter().map(|s| s.unwrap()).collect::<Vec<_>>();
+        assert!(
+            std[0] > 0.0 && std[0] < 0.1 && std[1] > 0.0 && std[1] < 2.0,
+            "{std:?}"
+        );
+        // The optimum: the NLL is no lower at nearby points.
+        for d in [[1e-3, 0.0], [-1e-3, 0.0], [0.0, 1e-2], [0.0, -1e-2]] {
+            let q = [fit.p[0] + d[0], fit.p[1] + d[1]];
+            assert!(lik.nll(&model, &q, &prior, span, None).unwrap() >= fit.nll);
+        }
+    }
+
+    #[test]
+    fn standard_errors_match_the_inverse_hessian_in_natural_coordinates() {
+        // A quadratic NLL in p maps through the transforms; the std must come out in p units.
+        let domains = [Domain::Positive, Domain::Interval(0.0, 10.0)];
+        let p = [2.0, 3.0];
+        let z: Vec<f64> = domains
+            .iter()
+            .zip(p)
+            .map(|(d, p)| d.to_unconstrained(p))
+            .collect();
+        // f(p) = ½ (p−p*)ᵀ H (p−p*) with H = diag(4, 25) at p = p*: H_z = J H J.
+        let j: Vec<f64> = domains.iter().zip(&z).map(|(d, &z)| d.dp_dz(z)).collect();
+        let hz = DMatrix::from_row_slice(2, 2, &[4.0 * j[0] * j[0], 0.0, 0.0, 25.0 * j[1] * j[1]]);
+        let (std, inv) = uncertainty(&domains, &z, &hz, &[0.0, 0.0]);
+        assert!((std[0].unwrap() - 0.5).abs() < 1e-12 && (std[1].unwrap() - 0.2).abs() < 1e-12);
+        assert!(inv.is_some());
+    }
+}

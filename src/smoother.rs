@@ -1,0 +1,115 @@
+//! The Rauch–Tung–Striebel smoother over a window (paper eq. 7).
+//!
+//! From the filter's trace (predicted and filtered estimates, and the Φ of each step):
+//! Lₖ = Pₖ Φₖ₊₁ᵀ (P⁻ₖ₊₁)⁻¹, x̂ₖ|M = x̂ₖ + Lₖ (x̂ₖ₊₁|M − x̂⁻ₖ₊₁),
+//! Pₖ|M = Pₖ + Lₖ (Pₖ₊₁|M − P⁻ₖ₊₁) Lₖᵀ, backwards from the newest sample M.
+
+use crate::filter::{symmetrise, Gaussian};
+use crate::likelihood::Trace;
+
+/// Smoothed estimates of the trace's samples `from..` (all of them for `from = 0`).
+///
+/// P⁻ is factored by Cholesky; where it is not positive definite the smoother falls back to
+/// the filtered estimate at that sample (and so on backwards from it).
+pub fn rts(trace: &Trace, from: usize) -> Vec<Gaussian> {
+    let len = trace.filtered.len();
+    if len == 0 || from >= len {
+        return vec![];
+    }
+    let mut out: Vec<Gaussian> = trace.filtered[from..].to_vec();
+    for k in (from..len - 1).rev() {
+        let i = k - from;
+        let filt = &trace.filtered[k];
+        let pred = &trace.predicted[k + 1];
+        let phi = &trace.phi[k + 1];
+        // Lᵀ = (P⁻ₖ₊₁)⁻¹ Φ Pₖ, P⁻ symmetric.
+        let Some(chol) = pred.p.clone().cholesky() else {
+            continue;
+        };
+        let l = chol.solve(&(phi * &filt.p)).transpose();
+        let next = &out[i + 1];
+        let x = &filt.x + &l * (&next.x - &pred.x);
+        let mut p = &filt.p + &l * (&next.p - &pred.p) * l.transpose();
+        symmetrise(&mut p);
+        out[i] = Gaussian::new(x, p);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::likelihood::{Span, WindowLikelihood, WindowPrior};
+    use crate::testdata::{case_data, robot};
+    use nalgebra::{DMatrix, DVector};
+
+    /// The smoother equals the exact Gaussian conditional of a scalar random walk observed in
+    /// noise, computed by solving the joint normal equations.
+    #[test]
+    fn scalar_random_walk_matches_batch_solution() {
+        let text = r#"{"name": "rw", "states": ["x"], "outputs": ["y"],
+            "parameters": {"q": {"nominal": 1, "initial": 1, "positive": true}},
+            "A": [[0]], "G": [["sqrt(q)"]], "C": [[1]], "R": [[0.5]], "x0": [0], "P0": [[2]]}"#;
+        let model = crate::model::Model::from_json(text, "rw.json").unwrap();
+        let t = [0.0, 1.0, 2.0, 3.0, 4.0];
+        let y = [0.3, -0.2, 0.9, 1.4, 0.8];
+        let mut lik = WindowLikelihood::new(&model);
+        let prior = WindowPrior {
+            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
+            predict_from: None,
+        };
+        let mut trace = Trace::default();
+        let span = Span {
+            t: &t,
+            u: &[],
+            y: &y,
+            nll_from: 0,
+        };
+        lik.nll(&model, &[1.0], &prior, span, Some(&mut trace))
+            .unwrap();
+        let sm = rts(&trace, 0);
+        // Joint prior covariance of x_0..x_4: Cov(x_i, x_j) = P0 + q·min(i, j) with dt = 1.
+        let n = t.len();
+        let k = DMatrix::from_fn(n, n, |i, j| 2.0 + i.min(j) as f64);
+        let s = &k + DMatrix::identity(n, n) * 0.5;
+        let gain = &k * s.clone().try_inverse().unwrap();
+        let mean = &gain * DVector::from_column_slice(&y);
+        let cov = &k - &gain * &k;
+        for i in 0..n {
+            assert!((sm[i].x[0] - mean[i]).abs() < 1e-12, "x {i}");
+            assert!((sm[i].p[(0, 0)] - cov[(i, i)]).abs() < 1e-12, "P {i}");
+        }
+    }
+
+    #[test]
+    fn smoothing_the_robot_window_reduces_the_error_of_the_flexible_states() {
+        let model = robot();
+        let data = case_data("a");
+        let mut lik = WindowLikelihood::new(&model);
+        let prior = WindowPrior {
+            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
+            predict_from: None,
+        };
+        let mut trace = Trace::default();
+        let span = Span {
+            t: &data.t[..60],
+            u: &data.u[..60],
+            y: &data.y[..120],
+            nll_from: 0,
+        };
+        lik.nll(&model, &[1.0, 1.0], &prior, span, Some(&mut trace))
+            .unwrap();
+        let sm = rts(&trace, 30);
+        assert_eq!(sm.len(), 30);
+        let x = data.x.as_ref().unwrap();
+        let (mut e_f, mut e_s) = (0.0, 0.0);
+        for (i, s) in sm.iter().enumerate() {
+            let k = 30 + i;
+            e_f += (trace.filtered[k].x[2] - x[4 * k + 2]).powi(2);
+            e_s += (s.x[2] - x[4 * k + 2]).powi(2);
+            assert!(s.p[(2, 2)] <= trace.filtered[k].p[(2, 2)] * (1.0 + 1e-9));
+        }
+        assert!(e_s < e_f, "smoothed {e_s} vs filtered {e_f}");
+        assert_eq!(sm.last().unwrap(), trace.filtered.last().unwrap());
+    }
+}
