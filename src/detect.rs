@@ -286,11 +286,12 @@ mod tests {
     #[test]
     fn persistence_delays_raise_and_clear() {
         let cfg = DetectConfig {
+            method: Method::Wald,
             persistence: 3,
             ..Default::default()
         };
         let mut d = Detector::new(cfg, 1);
-        let (nom, s) = ([1.0], [None]);
+        let (nom, s) = ([1.0], [Some(0.01)]);
         let seq = [1.5, 1.5, 1.5, 1.0, 1.0, 1.0];
         let active: Vec<bool> = seq
             .iter()
