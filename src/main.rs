@@ -1,1 +1,151 @@
-fn main() {}
+//! The `kfml` command: thin over the library (parse, load, run, map errors to exit codes).
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use kfml::cli::EstimatorArgs;
+use kfml::estimator::{Estimator, EstimatorConfig};
+use kfml::io::{load_data, load_model, load_scenario};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "kfml",
+    version,
+    about = "Online parametric fault diagnosis with the KF-ML method, over Zenoh"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the sliding-window estimator over a data CSV; one estimate (JSON) per line on stdout.
+    Fit {
+        /// The model file.
+        #[arg(long)]
+        model: PathBuf,
+        /// Stream id written into the estimates.
+        #[arg(long, default_value = "robot")]
+        stream: String,
+        #[command(flatten)]
+        estimator: EstimatorArgs,
+        /// The data CSV (t, inputs, outputs as named in the model).
+        data: PathBuf,
+    },
+    /// Simulate a scenario; writes t, inputs, outputs, true states and parameters as CSV.
+    Simulate {
+        /// The scenario file.
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Random seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output file (stdout if omitted).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+/// Why a command failed: the exit code follows (2 for usage or configuration, 1 at run time).
+enum Failure {
+    /// Bad usage or a bad file: exit code 2.
+    Usage(anyhow::Error),
+    /// A failure while running: exit code 1.
+    Runtime(anyhow::Error),
+}
+
+impl From<anyhow::Error> for Failure {
+    fn from(e: anyhow::Error) -> Self {
+        Failure::Runtime(e)
+    }
+}
+
+impl From<std::io::Error> for Failure {
+    fn from(e: std::io::Error) -> Self {
+        Failure::Runtime(e.into())
+    }
+}
+
+/// Marks a loading error as a usage/configuration error.
+fn usage<T>(r: Result<T>) -> Result<T, Failure> {
+    r.map_err(Failure::Usage)
+}
+
+fn run(cli: Cli) -> Result<(), Failure> {
+    match cli.command {
+        Command::Fit {
+            model,
+            stream,
+            estimator,
+            data,
+        } => {
+            let model = usage(load_model(&model))?;
+            let data = usage(load_data(&data, &model))?;
+            let cfg = estimator.apply(EstimatorConfig::default());
+            Ok(fit(&stream, model, cfg, &data)?)
+        }
+        Command::Simulate {
+            scenario,
+            seed,
+            out,
+        } => {
+            let (sc, model) = usage(load_scenario(&scenario))?;
+            let data =
+                kfml::sim::simulate(&model, &sc, seed).map_err(|e| Failure::Runtime(e.into()))?;
+            let text = kfml::data::write_csv(&data, &model);
+            match out {
+                Some(path) => std::fs::write(&path, text)
+                    .with_context(|| format!("cannot write {}", path.display()))?,
+                None => std::io::stdout().write_all(text.as_bytes())?,
+            }
+            Ok(())
+        }
+    }
+}
+
+fn fit(
+    stream: &str,
+    model: Arc<kfml::model::Model>,
+    cfg: EstimatorConfig,
+    data: &kfml::data::DataSet,
+) -> Result<()> {
+    let (m, r) = (model.m(), model.r());
+    let mut est = Estimator::new(stream, model, cfg);
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::new(stdout.lock());
+    for k in 0..data.len() {
+        let e = est
+            .step(
+                data.t[k],
+                &data.u[k * m..(k + 1) * m],
+                &data.y[k * r..(k + 1) * r],
+                true,
+            )
+            .with_context(|| format!("sample {k} (t = {})", data.t[k]))?;
+        serde_json::to_writer(&mut out, &e)?;
+        out.write_all(b"\n")?;
+    }
+    out.flush()?;
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(Failure::Usage(e)) => {
+            eprintln!("kfml: {e:#}");
+            ExitCode::from(2)
+        }
+        Err(Failure::Runtime(e)) => {
+            eprintln!("kfml: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}

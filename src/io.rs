@@ -1,0 +1,40 @@
+//! File loading for the commands and the daemon (the shell side: the core never reads files).
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+
+use crate::data::{parse_csv, DataSet};
+use crate::model::Model;
+use crate::sim::Scenario;
+
+/// Reads a text file, naming it in the error.
+pub fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))
+}
+
+/// Loads and validates a model file.
+pub fn load_model(path: &Path) -> Result<Arc<Model>> {
+    let text = read_text(path)?;
+    Ok(Arc::new(Model::from_json(
+        &text,
+        &path.display().to_string(),
+    )?))
+}
+
+/// Loads a scenario file and the model it names (relative to the scenario's directory).
+pub fn load_scenario(path: &Path) -> Result<(Scenario, Arc<Model>)> {
+    let text = read_text(path)?;
+    let scenario = Scenario::from_json(&text, &path.display().to_string())?;
+    let model = load_model(&scenario.model_path(path))
+        .with_context(|| format!("{}: loading its model", path.display()))?;
+    scenario.validate(&model)?;
+    Ok((scenario, model))
+}
+
+/// Loads a data CSV for `model`.
+pub fn load_data(path: &Path, model: &Model) -> Result<DataSet> {
+    let text = read_text(path)?;
+    Ok(parse_csv(&text, model, &path.display().to_string())?)
+}
