@@ -1,0 +1,156 @@
+//! `kfml fit` through the built binary, against the independent peer implementation's sliding
+//! runs (tests/data/*.peer-results.csv, statsmodels), with the paper's `running` prior.
+
+use std::process::Command;
+
+use kfml::wire::Estimate;
+
+fn fit(data: &str, window: &str, extra: &[&str]) -> Vec<Estimate> {
+    let out = Command::new(env!("CARGO_BIN_EXE_kfml"))
+        .args([
+            "fit",
+            "--model",
+            "config/models/robot-joint.json",
+            "--window",
+            window,
+        ])
+        .args(extra)
+        .arg(data)
+        .output()
+        .expect("run kfml fit");
+    assert!(
+        out.status.success(),
+        "kfml fit failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("each line is one estimate"))
+        .collect()
+}
+
+fn peer_rows(path: &str) -> Vec<(f64, f64)> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            (f[2], f[3])
+        })
+        .collect()
+}
+
+fn compare(case: &str, window: usize) {
+    let ests = fit(
+        &format!("tests/data/case_{case}_seed1.data.csv"),
+        &window.to_string(),
+        &["--prior", "running"],
+    );
+    let peer = peer_rows(&format!("tests/data/case_{case}_seed1.peer-results.csv"));
+    assert_eq!(ests.len(), 315);
+    assert_eq!(peer.len(), 315);
+    let mut worst = (0.0f64, 0);
+    for (k, (e, (th, sg))) in ests.iter().zip(&peer).enumerate() {
+        assert_eq!(e.seq, k as u64);
+        if k + 1 < window {
+            assert!(e.fit.is_none(), "no fit before the first window");
+            continue;
+        }
+        let d = (e.parameters["theta"] / th - 1.0)
+            .abs()
+            .max((e.parameters["sigma"] / sg - 1.0).abs());
+        if d > worst.0 {
+            worst = (d, k);
+        }
+        let fit = e.fit.as_ref().unwrap();
+        assert!(fit.converged, "M = {k}: {fit:?}");
+    }
+    eprintln!(
+        "case {case}: worst relative difference of θ̂, σ̂ to the peer {:.2e} at M = {}",
+        worst.0, worst.1
+    );
+    assert!(worst.0 < 1e-3, "case {case}: {worst:?}");
+}
+
+#[test]
+fn running_prior_matches_peer_case_a() {
+    compare("a", 30);
+}
+
+#[test]
+fn running_prior_matches_peer_case_b() {
+    compare("b", 10);
+}
+
+#[test]
+fn estimates_follow_the_wire_schema() {
+    let ests = fit("tests/data/case_a_seed1.data.csv", "30", &[]);
+    let raw = serde_json::to_value(&ests[100]).unwrap();
+    for key in [
+        "stream",
+        "t",
+        "seq",
+        "parameters",
+        "std",
+        "fault",
+        "state",
+        "smoothed",
+        "fit",
+        "window",
+    ] {
+        assert!(raw.get(key).is_some(), "missing {key}");
+    }
+    let keys: Vec<&String> = raw["parameters"].as_object().unwrap().keys().collect();
+    assert_eq!(
+        keys,
+        ["theta", "sigma"],
+        "parameters keep the model's order"
+    );
+    assert_eq!(raw["smoothed"]["t"].as_array().unwrap().len(), 30);
+    assert_eq!(raw["smoothed"]["x"][0].as_array().unwrap().len(), 4);
+    assert_eq!(raw["window"]["len"], 30);
+    assert!((raw["window"]["t_start"].as_f64().unwrap() - 7.1).abs() < 1e-9);
+    assert!(serde_json::to_value(&ests[0]).unwrap()["fit"].is_null());
+}
+
+#[test]
+fn bad_usage_exits_with_2_and_names_the_file() {
+    let out = Command::new(env!("CARGO_BIN_EXE_kfml"))
+        .args([
+            "fit",
+            "--model",
+            "config/scenarios/case-a.json",
+            "tests/data/case_a_seed1.data.csv",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("case-a.json"), "{err}");
+}
+
+#[test]
+fn simulate_is_deterministic_per_seed() {
+    let sim = |seed: &str| {
+        let out = Command::new(env!("CARGO_BIN_EXE_kfml"))
+            .args([
+                "simulate",
+                "--scenario",
+                "config/scenarios/case-b.json",
+                "--seed",
+                seed,
+            ])
+            .output()
+            .unwrap();
+        assert!(out.status.success());
+        out.stdout
+    };
+    let a = sim("7");
+    assert_eq!(a, sim("7"));
+    assert_ne!(a, sim("8"));
+    let text = String::from_utf8(a).unwrap();
+    assert!(text.starts_with("t,i_c,encoder,tacho,x.Omega,x.dOmega,x.eps,x.deps,p.theta,p.sigma\n"));
+    assert_eq!(text.lines().count(), 316);
+}
