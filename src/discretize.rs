@@ -185,6 +185,41 @@ impl Discretizer {
         }
     }
 
+    /// Whether [`Discretizer::derivative_into`] is available (A parameter-free).
+    pub fn has_derivative(&self) -> bool {
+        self.constant_a
+    }
+
+    /// Writes ∂Φ, ∂Γ, ∂Qd by one parameter into `out`, from the model's matrices `sys` and
+    /// their derivatives `dsys` by that parameter. Exact, and only for a parameter-free A:
+    /// then ∂Φ = 0, ∂Γ = Ψ ∂B and ∂Qd is the cached Van Loan map applied to
+    /// ∂Qc = ∂G Gᵀ + G ∂Gᵀ.
+    pub fn derivative_into(
+        &mut self,
+        sys: &SystemMatrices,
+        dsys: &SystemMatrices,
+        key: i64,
+        out: &mut Discrete,
+    ) {
+        assert!(self.constant_a, "derivative_into needs a parameter-free A");
+        let entry = self.entry(&sys.a, key);
+        let c = entry.constant_a.as_ref().expect("constant-A cache entry");
+        out.phi.fill(0.0);
+        c.psi.mul_to(&dsys.b, &mut out.gamma);
+        out.qd.fill(0.0);
+        let n = sys.a.nrows();
+        let mut k = 0;
+        for i in 0..n {
+            for j in i..n {
+                let dqc_ij = dsys.g.row(i).dot(&sys.g.row(j)) + sys.g.row(i).dot(&dsys.g.row(j));
+                if dqc_ij != 0.0 {
+                    out.qd.zip_apply(&c.qd_basis[k], |o, b| *o += dqc_ij * b);
+                }
+                k += 1;
+            }
+        }
+    }
+
     /// Φ, Γ, Qd of `sys` over `dt` (quantised to [`DT_RESOLUTION`]).
     pub fn discretize(&mut self, sys: &SystemMatrices, dt: f64) -> Discrete {
         let mut out = Discrete::zeros(sys.a.nrows(), sys.b.ncols());

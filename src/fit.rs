@@ -81,6 +81,11 @@ struct Problem<'a> {
     domains: &'a [Domain],
     fd_step: f64,
     evaluations: &'a Cell<u64>,
+    /// Whether the likelihood has an exact gradient (forward sensitivities).
+    exact: bool,
+    /// The last (z, NLL, ∇_z NLL) of an exact evaluation: the line search asks for the cost and
+    /// then the gradient at the same point, which one sensitivity pass gives together.
+    last: &'a RefCell<Option<(Vec<f64>, f64, Vec<f64>)>>,
 }
 
 impl Problem<'_> {
@@ -103,14 +108,45 @@ impl Problem<'_> {
     /// The NLL as the line search sees it: an infeasible point (the filter failed there) is a
     /// large finite cost, so the search backs off instead of aborting.
     fn cost_or_penalty(&self, z: &[f64]) -> f64 {
-        self.nll_z(z).unwrap_or(INFEASIBLE)
+        let f = if self.exact {
+            self.value_grad_z(z).map(|(f, _)| f)
+        } else {
+            self.nll_z(z)
+        };
+        f.unwrap_or(INFEASIBLE)
     }
 
     fn step(&self, z: f64) -> f64 {
         self.fd_step * z.abs().max(1.0)
     }
 
+    /// NLL and its z-gradient in one sensitivity pass (exact models only), cached.
+    fn value_grad_z(&self, z: &[f64]) -> Result<(f64, Vec<f64>), ArgminError> {
+        if let Some((zc, f, g)) = self.last.borrow().as_ref() {
+            if zc.as_slice() == z {
+                return Ok((*f, g.clone()));
+            }
+        }
+        self.evaluations.set(self.evaluations.get() + 1);
+        let p = self.to_p(z);
+        let mut g = vec![0.0; z.len()];
+        let f = self
+            .lik
+            .borrow_mut()
+            .nll_grad(self.model, &p, self.prior, self.span, &mut g)
+            .map_err(|e| ArgminError::msg(format!("NLL at p = {p:?}: {e}")))?;
+        // Chain rule to the unconstrained coordinates: ∂f/∂zᵢ = ∂f/∂pᵢ · dpᵢ/dzᵢ.
+        for ((gi, d), &zi) in g.iter_mut().zip(self.domains).zip(z) {
+            *gi *= d.dp_dz(zi);
+        }
+        *self.last.borrow_mut() = Some((z.to_vec(), f, g.clone()));
+        Ok((f, g))
+    }
+
     fn grad_z(&self, z: &[f64]) -> Result<Vec<f64>, ArgminError> {
+        if self.exact {
+            return self.value_grad_z(z).map(|(_, g)| g);
+        }
         let mut g = vec![0.0; z.len()];
         let mut zz = z.to_vec();
         for i in 0..z.len() {
@@ -128,6 +164,23 @@ impl Problem<'_> {
     /// Hessian in z by central differences of the NLL (f0 = NLL at z).
     fn hessian_z(&self, z: &[f64], f0: f64) -> Result<DMatrix<f64>, ArgminError> {
         let k = z.len();
+        if self.exact {
+            // Central differences of the exact gradient, symmetrised.
+            let mut h = DMatrix::zeros(k, k);
+            let mut zz = z.to_vec();
+            for j in 0..k {
+                let hj = 1e-5 * z[j].abs().max(1.0);
+                zz[j] = z[j] + hj;
+                let gp = self.value_grad_z(&zz)?.1;
+                zz[j] = z[j] - hj;
+                let gm = self.value_grad_z(&zz)?.1;
+                zz[j] = z[j];
+                for i in 0..k {
+                    h[(i, j)] = (gp[i] - gm[i]) / (2.0 * hj);
+                }
+            }
+            return Ok((&h + h.transpose()) * 0.5);
+        }
         let mut h = DMatrix::zeros(k, k);
         let mut zz = z.to_vec();
         // A larger step than the gradient's: second differences lose twice the digits.
@@ -391,6 +444,7 @@ pub fn fit_window(
         .collect();
     let lik = RefCell::new(lik);
     let evaluations = Cell::new(0);
+    let last = RefCell::new(None);
     let problem = Problem {
         model,
         lik: &lik,
@@ -399,6 +453,8 @@ pub fn fit_window(
         domains: &domains,
         fd_step: opts.fd_step,
         evaluations: &evaluations,
+        exact: WindowLikelihood::has_exact_gradient(model),
+        last: &last,
     };
     let fail = |problem: &Problem, msg: String| FitResult {
         p: start.to_vec(),

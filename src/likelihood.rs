@@ -5,7 +5,7 @@
 //! p from a window prior. The filter may start before the window (a lead-in, for the `refilter`
 //! prior); only the innovations from `nll_from` on enter the sum.
 
-use nalgebra::DVector;
+use nalgebra::{DMatrix, DVector};
 
 use crate::discretize::{dt_key, Discrete, Discretizer};
 use crate::filter::{self, FilterError, Gaussian};
@@ -65,6 +65,13 @@ pub struct WindowLikelihood {
     scratch: Vec<f64>,
     /// Discretisations at the current candidate p, one per distinct dt of the span.
     steps: Vec<(i64, Discrete)>,
+    /// ∂(A, B, G, C, D, R)/∂pᵢ at the current candidate p.
+    dsys: Vec<SystemMatrices>,
+    /// ∂(Φ, Γ, Qd)/∂pᵢ per distinct dt, parallel to `steps`.
+    dsteps: Vec<Vec<Discrete>>,
+    /// Sensitivities ∂x/∂pᵢ and ∂P/∂pᵢ of the filter's state.
+    dx: Vec<DVector<f64>>,
+    dp: Vec<DMatrix<f64>>,
 }
 
 impl WindowLikelihood {
@@ -75,7 +82,154 @@ impl WindowLikelihood {
             sys: model.matrices(&model.initial()),
             scratch: Vec::new(),
             steps: Vec::new(),
+            dsys: vec![],
+            dsteps: vec![],
+            dx: vec![],
+            dp: vec![],
         }
+    }
+
+    /// Whether [`WindowLikelihood::nll_grad`] is exact for `model` (symbolic derivatives of the
+    /// model and a parameter-free A); otherwise callers use difference gradients.
+    pub fn has_exact_gradient(model: &Model) -> bool {
+        model.has_derivatives() && !model.dependence().a
+    }
+
+    /// The window NLL and its gradient by p (in `grad`), by forward sensitivities of the filter:
+    /// one pass carries ∂x/∂pᵢ and ∂P/∂pᵢ through every predict and update.
+    ///
+    /// Requires [`WindowLikelihood::has_exact_gradient`].
+    pub fn nll_grad(
+        &mut self,
+        model: &Model,
+        p: &[f64],
+        prior: &WindowPrior,
+        span: Span<'_>,
+        grad: &mut [f64],
+    ) -> Result<f64, FilterError> {
+        let k = p.len();
+        let (n, m, r) = (model.n(), model.m(), model.r());
+        model.matrices_into(p, &mut self.scratch, &mut self.sys);
+        if self.dsys.len() != k {
+            self.dsys = vec![self.sys.clone(); k];
+        }
+        for i in 0..k {
+            model.derivatives_into(p, i, &mut self.scratch, &mut self.dsys[i]);
+        }
+        self.steps.clear();
+        self.dsteps.clear();
+        self.dx = vec![DVector::zeros(n); k];
+        self.dp = vec![DMatrix::zeros(n, n); k];
+        grad.iter_mut().for_each(|g| *g = 0.0);
+        let mut state = prior.state.clone();
+        let mut nll = 0.0;
+        for step in 0..span.len() {
+            let from = if step == 0 {
+                prior.predict_from.as_ref().map(|(t, u)| (*t, u.as_slice()))
+            } else {
+                Some((span.t[step - 1], &span.u[(step - 1) * m..step * m]))
+            };
+            if let Some((t_prev, u_prev)) = from {
+                let key = dt_key(span.t[step] - t_prev);
+                let idx = self.discrete_with_derivatives(key, k);
+                let d = &self.steps[idx].1;
+                let dd = &self.dsteps[idx];
+                let uv = DVector::from_column_slice(u_prev);
+                let phi_t = d.phi.transpose();
+                for i in 0..k {
+                    // ∂x⁻ = ∂Φ x + Φ ∂x + ∂Γ u;  ∂P⁻ = ∂Φ P Φᵀ + Φ ∂P Φᵀ + Φ P ∂Φᵀ + ∂Qd.
+                    let mut dxi = &dd[i].phi * &state.x + &d.phi * &self.dx[i];
+                    if m > 0 {
+                        dxi += &dd[i].gamma * &uv;
+                    }
+                    let dphi_p_phit = &dd[i].phi * &state.p * &phi_t;
+                    let mut dpi = &d.phi * &self.dp[i] * &phi_t
+                        + &dphi_p_phit
+                        + dphi_p_phit.transpose()
+                        + &dd[i].qd;
+                    filter::symmetrise(&mut dpi);
+                    self.dx[i] = dxi;
+                    self.dp[i] = dpi;
+                }
+                filter::predict(&mut state, d, u_prev);
+            }
+            let y = DVector::from_column_slice(&span.y[step * r..(step + 1) * r]);
+            let u = DVector::from_column_slice(&span.u[step * m..(step + 1) * m]);
+            let c = &self.sys.c;
+            let mut innov = &y - c * &state.x;
+            if m > 0 {
+                innov -= &self.sys.d * &u;
+            }
+            let pct = &state.p * c.transpose();
+            let s_mat = c * &pct + &self.sys.r;
+            let chol = s_mat
+                .clone()
+                .cholesky()
+                .ok_or(FilterError::NotPositiveDefinite)?;
+            let s_inv_r = chol.solve(&innov);
+            let ln_det: f64 = 2.0
+                * chol
+                    .l_dirty()
+                    .diagonal()
+                    .iter()
+                    .map(|v| v.ln())
+                    .sum::<f64>();
+            let term =
+                0.5 * innov.dot(&s_inv_r) + 0.5 * ln_det + 0.5 * r as f64 * crate::filter::LN_2PI;
+            if !term.is_finite() {
+                return Err(FilterError::NonFinite);
+            }
+            let gain = chol.solve(&pct.transpose()).transpose(); // K = P⁻Cᵀ S⁻¹
+            let counts = step >= span.nll_from;
+            for i in 0..k {
+                let ds = &self.dsys[i];
+                // ∂r = −∂C x − C ∂x − ∂D u;  ∂S = ∂C P Cᵀ + C ∂P Cᵀ + C P ∂Cᵀ + ∂R.
+                let mut dr = -(&ds.c * &state.x) - c * &self.dx[i];
+                if m > 0 {
+                    dr -= &ds.d * &u;
+                }
+                let dc_pct = &ds.c * &pct;
+                let dsi = &dc_pct + dc_pct.transpose() + c * &self.dp[i] * c.transpose() + &ds.r;
+                if counts {
+                    // ∂(½ rᵀS⁻¹r + ½ ln det S) = (S⁻¹r)ᵀ∂r − ½ (S⁻¹r)ᵀ ∂S (S⁻¹r) + ½ tr(S⁻¹ ∂S).
+                    let tr = chol.solve(&dsi).trace();
+                    grad[i] += s_inv_r.dot(&dr) - 0.5 * s_inv_r.dot(&(&dsi * &s_inv_r)) + 0.5 * tr;
+                }
+                // ∂K = (∂P Cᵀ + P ∂Cᵀ − K ∂S) S⁻¹.
+                let rhs = &self.dp[i] * c.transpose() + &state.p * ds.c.transpose() - &gain * &dsi;
+                let dk = chol.solve(&rhs.transpose()).transpose();
+                // ∂x⁺ = ∂x + ∂K r + K ∂r;  ∂P⁺ = ∂P − ∂K S Kᵀ − K ∂S Kᵀ − K S ∂Kᵀ.
+                self.dx[i] += &dk * &innov + &gain * &dr;
+                let dk_s_kt = &dk * &s_mat * gain.transpose();
+                let mut dpi =
+                    &self.dp[i] - &dk_s_kt - dk_s_kt.transpose() - &gain * &dsi * gain.transpose();
+                filter::symmetrise(&mut dpi);
+                self.dp[i] = dpi;
+            }
+            if counts {
+                nll += term;
+            }
+            filter::update(&mut state, &self.sys, y.as_slice(), u.as_slice())?;
+        }
+        Ok(nll)
+    }
+
+    /// Index into `steps`/`dsteps` of the discretisation and its derivatives for `key`.
+    fn discrete_with_derivatives(&mut self, key: i64, k: usize) -> usize {
+        if let Some(i) = self.steps.iter().position(|(kk, _)| *kk == key) {
+            return i;
+        }
+        let (n, m) = (self.sys.a.nrows(), self.sys.b.ncols());
+        let mut d = Discrete::zeros(n, m);
+        self.discretizer.discretize_into(&self.sys, key, &mut d);
+        let mut dd = vec![Discrete::zeros(n, m); k];
+        for (i, out) in dd.iter_mut().enumerate() {
+            self.discretizer
+                .derivative_into(&self.sys, &self.dsys[i], key, out);
+        }
+        self.steps.push((key, d));
+        self.dsteps.push(dd);
+        self.steps.len() - 1
     }
 
     /// The model's matrices at the last evaluated p.
@@ -210,6 +364,57 @@ mod tests {
         }
         assert_eq!(count, 48);
         eprintln!("worst relative NLL difference over {count} points: {worst:e}");
+    }
+
+    #[test]
+    fn gradient_matches_central_differences() {
+        let model = Model::from_json(crate::testdata::ROBOT, "robot-joint.json").unwrap();
+        assert!(WindowLikelihood::has_exact_gradient(&model));
+        let data = case_data("a");
+        let mut lik = WindowLikelihood::new(&model);
+        for (s, prior_from) in [(0usize, false), (120, true)] {
+            let prior = if prior_from {
+                WindowPrior {
+                    state: Gaussian::new(
+                        DVector::from_column_slice(&data.x.as_ref().unwrap()[4 * (s - 1)..4 * s]),
+                        DMatrix::identity(4, 4) * 1e-6,
+                    ),
+                    predict_from: Some((data.t[s - 1], DVector::from_element(1, data.u[s - 1]))),
+                }
+            } else {
+                WindowPrior {
+                    state: Gaussian::new(model.x0.clone(), model.p0.clone()),
+                    predict_from: None,
+                }
+            };
+            let e = s + 60;
+            let span = Span {
+                t: &data.t[s..e],
+                u: &data.u[s..e],
+                y: &data.y[2 * s..2 * e],
+                nll_from: 30,
+            };
+            for p in [[1.0, 1.0], [1.4, 7.0], [0.3, 0.9]] {
+                let mut g = [0.0; 2];
+                let f = lik.nll_grad(&model, &p, &prior, span, &mut g).unwrap();
+                let f0 = lik.nll(&model, &p, &prior, span, None).unwrap();
+                assert!((f - f0).abs() <= 1e-12 * f0.abs(), "value {f} vs {f0}");
+                for i in 0..2 {
+                    let h = 1e-6 * p[i];
+                    let (mut lo, mut hi) = (p, p);
+                    lo[i] -= h;
+                    hi[i] += h;
+                    let fd = (lik.nll(&model, &hi, &prior, span, None).unwrap()
+                        - lik.nll(&model, &lo, &prior, span, None).unwrap())
+                        / (2.0 * h);
+                    assert!(
+                        (g[i] - fd).abs() <= 1e-5 * fd.abs().max(1.0),
+                        "s {s} p {p:?} dNLL/dp{i}: {} vs {fd}",
+                        g[i]
+                    );
+                }
+            }
+        }
     }
 
     #[test]

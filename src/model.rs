@@ -210,6 +210,10 @@ struct EntryMatrix {
     entries: Vec<Entry>,
     /// Whether any entry names a parameter.
     depends_on_p: bool,
+    /// ∂entry/∂pᵢ for each parameter i (row-major like `entries`); empty when constant.
+    derivs: Vec<Vec<Entry>>,
+    /// Whether every entry could be differentiated symbolically.
+    derivs_ok: bool,
 }
 
 /// Which of the model's matrices depend on the parameters.
@@ -578,6 +582,56 @@ impl Model {
     }
 }
 
+impl Model {
+    /// Whether the symbolic derivatives of all matrices are available (else fits use
+    /// difference gradients).
+    pub fn has_derivatives(&self) -> bool {
+        self.entry_matrices().iter().all(|(_, m)| m.derivs_ok)
+    }
+
+    /// Writes ∂A/∂pᵢ, ∂B/∂pᵢ, ∂G/∂pᵢ, ∂C/∂pᵢ, ∂D/∂pᵢ, ∂R/∂pᵢ at `p` into `out` (symbolic
+    /// derivatives of the model's expressions, compiled at load).
+    pub fn derivatives_into(
+        &self,
+        p: &[f64],
+        i: usize,
+        scratch: &mut Vec<f64>,
+        out: &mut SystemMatrices,
+    ) {
+        self.symbol_values(p, scratch);
+        deriv_matrix_into(&self.a, i, scratch, &mut out.a);
+        deriv_matrix_into(&self.b, i, scratch, &mut out.b);
+        deriv_matrix_into(&self.g, i, scratch, &mut out.g);
+        deriv_matrix_into(&self.c, i, scratch, &mut out.c);
+        deriv_matrix_into(&self.d, i, scratch, &mut out.d);
+        deriv_matrix_into(&self.r, i, scratch, &mut out.r);
+    }
+
+    /// ∂(A, B, G, C, D, R)/∂pᵢ at `p`.
+    pub fn derivatives(&self, p: &[f64], i: usize) -> SystemMatrices {
+        let mut out = self.matrices(p);
+        let mut scratch = vec![];
+        self.derivatives_into(p, i, &mut scratch, &mut out);
+        out
+    }
+}
+
+fn deriv_matrix_into(em: &EntryMatrix, i: usize, vals: &[f64], out: &mut DMatrix<f64>) {
+    if out.nrows() != em.rows || out.ncols() != em.cols {
+        *out = DMatrix::zeros(em.rows, em.cols);
+    }
+    match em.derivs.get(i) {
+        None => out.fill(0.0),
+        Some(d) => {
+            for r in 0..em.rows {
+                for c in 0..em.cols {
+                    out[(r, c)] = eval_entry(&d[r * em.cols + c], vals);
+                }
+            }
+        }
+    }
+}
+
 fn describe_domain(d: &Domain) -> String {
     match *d {
         Domain::Real => "(−∞, ∞)".into(),
@@ -647,6 +701,8 @@ impl EntryMatrix {
             cols,
             entries: vec![Entry::Const(0.0); rows * cols],
             depends_on_p: false,
+            derivs_ok: true,
+            derivs: vec![],
         }
     }
 }
@@ -737,6 +793,56 @@ impl Ctx<'_> {
         }
     }
 
+    /// The symbolic derivative of every entry by every parameter.
+    fn derivatives(
+        &self,
+        entries: &[Entry],
+        depends: bool,
+    ) -> Result<Option<Vec<Vec<Entry>>>, ModelError> {
+        if !depends {
+            return Ok(Some(vec![]));
+        }
+        let n_params = self.symbols.names.len() - self.symbols.n_constants;
+        let mut out = vec![];
+        for pi in 0..n_params {
+            let sym = self.symbols.n_constants + pi;
+            let mut row = Vec::with_capacity(entries.len());
+            for e in entries {
+                let d = match e {
+                    Entry::Expr { expr, symbols } => match symbols.iter().position(|&s| s == sym) {
+                        None => Entry::Const(0.0),
+                        Some(var) => {
+                            // An operator without a derivative rule (abs, …): the model then
+                            // has no symbolic derivatives and fits use difference gradients.
+                            let Ok(dexpr) = (**expr).clone().partial(var) else {
+                                return Ok(None);
+                            };
+                            let dsyms: Option<Vec<usize>> = dexpr
+                                .var_names()
+                                .iter()
+                                .map(|n| self.symbols.index(n))
+                                .collect();
+                            match dsyms {
+                                Some(dsyms) if dsyms.is_empty() => {
+                                    Entry::Const(dexpr.eval(&[]).unwrap_or(f64::NAN))
+                                }
+                                Some(dsyms) => Entry::Expr {
+                                    expr: Box::new(dexpr),
+                                    symbols: dsyms,
+                                },
+                                None => Entry::Const(f64::NAN),
+                            }
+                        }
+                    },
+                    Entry::Const(_) => Entry::Const(0.0),
+                };
+                row.push(d);
+            }
+            out.push(row);
+        }
+        Ok(Some(out))
+    }
+
     fn matrix(
         &self,
         matrix: &'static str,
@@ -780,11 +886,14 @@ impl Ctx<'_> {
         if list.is_empty() && cols > 0 {
             return Err(self.shape(matrix, "is empty".into()));
         }
+        let derivs = self.derivatives(&entries, depends_on_p)?;
         Ok(EntryMatrix {
             rows: list.len(),
             cols,
             entries,
             depends_on_p,
+            derivs_ok: derivs.is_some(),
+            derivs: derivs.unwrap_or_default(),
         })
     }
 
@@ -807,6 +916,8 @@ impl Ctx<'_> {
             cols: 1,
             entries,
             depends_on_p,
+            derivs_ok: true,
+            derivs: vec![],
         })
     }
 
@@ -902,6 +1013,34 @@ mod tests {
         assert_eq!(m.p0[(2, 2)], 1e-4);
         let dep = m.dependence();
         assert!(!dep.a && dep.b && dep.g && !dep.output);
+    }
+
+    #[test]
+    fn symbolic_derivatives_match_finite_differences() {
+        let m = load(ROBOT).unwrap();
+        let p = [1.3, 2.5];
+        for i in 0..2 {
+            let d = m.derivatives(&p, i);
+            let h = 1e-6;
+            let (mut lo, mut hi) = (p, p);
+            lo[i] -= h;
+            hi[i] += h;
+            let (a, b) = (m.matrices(&lo), m.matrices(&hi));
+            for (name, got, fd) in [
+                ("A", &d.a, (&b.a - &a.a) / (2.0 * h)),
+                ("B", &d.b, (&b.b - &a.b) / (2.0 * h)),
+                ("G", &d.g, (&b.g - &a.g) / (2.0 * h)),
+                ("R", &d.r, (&b.r - &a.r) / (2.0 * h)),
+            ] {
+                assert!(
+                    (got - &fd).amax() <= 1e-6 * fd.amax().max(1e-12),
+                    "d{name}/dp{i}: {got} vs {fd}"
+                );
+            }
+        }
+        assert!(m.has_derivatives());
+        assert_eq!(m.derivatives(&p, 1).b.amax(), 0.0);
+        assert!((m.derivatives(&p, 1).g[(1, 0)] - 0.001).abs() < 1e-15);
     }
 
     #[test]
@@ -1073,7 +1212,9 @@ mod tests {
             "parameters": {"k": {"nominal": 1, "initial": 1}},
             "A": [["-sqrt(w)*exp(0)*abs(-k) + ln(1) + sin(0) + cos(0) - 1"]], "G": [["2.5e-1"]],
             "C": [[1]], "R": [["1E-6"]], "x0": [0], "P0": [[1]]}"#;
-        let s = load(text).unwrap().matrices(&[3.0]);
+        let m = load(text).unwrap();
+        assert!(!m.has_derivatives(), "abs has no derivative rule");
+        let s = m.matrices(&[3.0]);
         assert!((s.a[(0, 0)] + 6.0).abs() < 1e-15, "{}", s.a);
         assert_eq!(s.g[(0, 0)], 0.25);
         assert_eq!(s.r[(0, 0)], 1e-6);
