@@ -7,7 +7,7 @@ use crate::estimator::{EstimatorConfig, PriorMode};
 use crate::fit::FitOptions;
 
 /// Flags that set up a stream's estimator (`kfml fit`, `kfml serve`, `kfml eval`).
-#[derive(Debug, Clone, Args)]
+#[derive(Debug, Clone, Default, Args)]
 pub struct EstimatorArgs {
     /// Window length N (measurements per fit).
     #[arg(long, short = 'N')]

@@ -135,7 +135,8 @@ impl Discretizer {
             return &self.cache[i];
         }
         if self.cache.len() >= self.capacity {
-            // Irregular streams: keep the most recent intervals, drop the oldest.
+            // Irregular streams: intervals enter in time order and a window slides forward, so
+            // the oldest interval is the one that left the window. Regular streams use one entry.
             self.cache.remove(0);
         }
         let dt = dt_of_key(key);

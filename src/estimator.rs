@@ -632,4 +632,76 @@ mod tests {
             assert_eq!(ea.state, eb.state);
         }
     }
+
+    #[test]
+    fn a_failed_fit_keeps_the_last_good_estimate_and_says_so() {
+        let data = case_data("a");
+        let model = Arc::new(robot());
+        let mut est = Estimator::new("s", model, EstimatorConfig::default());
+        let mut last_good = vec![];
+        for k in 0..40 {
+            let e = est
+                .step(
+                    data.t[k],
+                    &data.u[k..k + 1],
+                    &data.y[2 * k..2 * k + 2],
+                    true,
+                )
+                .unwrap();
+            if k == 39 {
+                last_good = e.parameters.values().copied().collect();
+            }
+        }
+        // One BFGS iteration cannot converge from a cold start: the fit fails, p̂ stays.
+        est.cfg.fit.max_iters = 1;
+        est.inv_hessian_z = None;
+        est.p_hat = vec![0.3, 0.9];
+        let e = est
+            .step(data.t[40], &data.u[40..41], &data.y[80..82], true)
+            .unwrap();
+        let fit = e.fit.unwrap();
+        assert!(!fit.converged && fit.error.is_some(), "{fit:?}");
+        assert_eq!(
+            e.parameters.values().copied().collect::<Vec<_>>(),
+            vec![0.3, 0.9]
+        );
+        assert_eq!(est.failed_fits(), 1);
+        assert_ne!(last_good, vec![0.3, 0.9]);
+    }
+
+    #[test]
+    fn irregular_sampling_is_handled_exactly() {
+        // Case a with jittered sample times: every fit converges and θ̂ stays accurate. Windows
+        // over the input step at 5 s are left out: with jitter the step falls between samples,
+        // where the zero-order hold of the sampled input is a model error, not a filter error.
+        let text = include_str!("../config/scenarios/case-a.json");
+        let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
+        v["jitter"] = serde_json::json!(0.01);
+        let sc = crate::sim::Scenario::from_json(&v.to_string(), "jitter.json").unwrap();
+        let model = Arc::new(robot());
+        let data = crate::sim::simulate(&model, &sc, 3).unwrap();
+        let dts: Vec<f64> = data.t.windows(2).map(|w| w[1] - w[0]).collect();
+        assert!(
+            dts.iter().any(|&d| (d - 0.1).abs() > 1e-3),
+            "sampling must be irregular"
+        );
+        let ests = run(&data, EstimatorConfig::default());
+        let errs: Vec<f64> = ests[82..100]
+            .iter()
+            .map(|e| (e.parameters["theta"] - 1.0).abs())
+            .collect();
+        assert!(ests[29..].iter().all(|e| e.fit.as_ref().unwrap().converged));
+        let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+        assert!(mean < 0.01, "mean |θ̂ − 1| = {mean}");
+        assert!(est_cache_grew(&model, &data));
+    }
+
+    fn est_cache_grew(model: &Arc<Model>, data: &DataSet) -> bool {
+        let mut d = Discretizer::new(true);
+        let sys = model.matrices(&[1.0, 1.0]);
+        for w in data.t.windows(2) {
+            d.discretize(&sys, w[1] - w[0]);
+        }
+        d.cached_intervals() > 1
+    }
 }
