@@ -39,6 +39,9 @@ pub struct EstimatorArgs {
     /// Leave the RTS-smoothed window out of the estimates.
     #[arg(long)]
     pub no_smooth: bool,
+    /// Input hold between samples: `zoh` (the paper) or `foh` (linear).
+    #[arg(long)]
+    pub hold: Option<crate::discretize::Hold>,
 }
 
 impl EstimatorArgs {
@@ -76,6 +79,9 @@ impl EstimatorArgs {
         }
         if self.no_smooth {
             base.smooth = false;
+        }
+        if let Some(h) = self.hold {
+            base.hold = h;
         }
         base
     }

@@ -2,7 +2,10 @@
 //!
 //! Φ = e^{A dt} and Γ = ∫₀^dt e^{As} ds · B come from one exponential of [[A, B], [0, 0]]·dt;
 //! Qd = ∫₀^dt e^{As} G Gᵀ e^{Aᵀs} ds from Van Loan's exponential of [[−A, GGᵀ], [0, Aᵀ]]·dt.
-//! The input is held constant over the step (zero-order hold).
+//! The input is held constant over the step (zero-order hold), or moves linearly from u_{k−1} to
+//! u_k (first-order hold): then x_k = Φ x_{k−1} + Γ u_{k−1} + Λ (u_k − u_{k−1}) with
+//! Λ = ∫₀^dt e^{A(dt−s)} B (s/dt) ds, the top-right block of one exponential of the 3-block
+//! matrix [[A, B, 0], [0, 0, I/dt], [0, 0, 0]]·dt.
 //!
 //! [`Discretizer`] caches, per distinct dt, everything that does not depend on the parameters:
 //! when A is parameter-free, Φ, Ψ = ∫₀^dt e^{As} ds and the Van Loan images of a basis of the
@@ -39,6 +42,39 @@ pub struct Discrete {
     pub gamma: DMatrix<f64>,
     /// Process-noise covariance Qd, n×n, symmetric.
     pub qd: DMatrix<f64>,
+    /// First-order-hold input matrix Λ = ∫₀^dt e^{A(dt−s)} B (s/dt) ds, n×m.
+    pub lambda: DMatrix<f64>,
+}
+
+/// How the input moves between two samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Hold {
+    /// Zero-order hold (the paper): u_{k−1} holds until t_k.
+    #[default]
+    Zoh,
+    /// First-order hold: u moves linearly from u_{k−1} to u_k.
+    Foh,
+}
+
+impl std::str::FromStr for Hold {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "zoh" => Ok(Hold::Zoh),
+            "foh" => Ok(Hold::Foh),
+            _ => Err(format!("unknown input hold {s:?} (expected zoh or foh)")),
+        }
+    }
+}
+
+impl std::fmt::Display for Hold {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Hold::Zoh => "zoh",
+            Hold::Foh => "foh",
+        })
+    }
 }
 
 impl Discrete {
@@ -48,6 +84,7 @@ impl Discrete {
             phi: DMatrix::zeros(n, n),
             gamma: DMatrix::zeros(n, m),
             qd: DMatrix::zeros(n, n),
+            lambda: DMatrix::zeros(n, m),
         }
     }
 }
@@ -63,6 +100,26 @@ pub fn phi_gamma(a: &DMatrix<f64>, b: &DMatrix<f64>, dt: f64) -> (DMatrix<f64>, 
     (
         e.view((0, 0), (n, n)).into_owned(),
         e.view((0, n), (n, m)).into_owned(),
+    )
+}
+
+/// Φ, Γ and the first-order-hold Λ from one exponential of [[A, B, 0], [0, 0, I/dt], [0, 0, 0]]·dt.
+pub fn phi_gamma_lambda(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    dt: f64,
+) -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>) {
+    let n = a.nrows();
+    let m = b.ncols();
+    let mut aug = DMatrix::zeros(n + 2 * m, n + 2 * m);
+    aug.view_mut((0, 0), (n, n)).copy_from(&(a * dt));
+    aug.view_mut((0, n), (n, m)).copy_from(&(b * dt));
+    aug.view_mut((n, n + m), (m, m)).fill_with_identity();
+    let e = aug.exp();
+    (
+        e.view((0, 0), (n, n)).into_owned(),
+        e.view((0, n), (n, m)).into_owned(),
+        e.view((0, n + m), (n, m)).into_owned(),
     )
 }
 
@@ -82,8 +139,9 @@ pub fn van_loan(a: &DMatrix<f64>, qc: &DMatrix<f64>, dt: f64) -> DMatrix<f64> {
 
 /// The exact discretisation at one parameter point, without any cache (the reference path).
 pub fn discretize(sys: &SystemMatrices, dt: f64) -> Discrete {
-    let (phi, gamma) = phi_gamma(&sys.a, &sys.b, dt);
+    let (phi, gamma, lambda) = phi_gamma_lambda(&sys.a, &sys.b, dt);
     Discrete {
+        lambda,
         phi,
         gamma,
         qd: van_loan(&sys.a, &sys.qc(), dt),
@@ -96,6 +154,8 @@ struct ConstantA {
     phi: DMatrix<f64>,
     /// Ψ = ∫₀^dt e^{As} ds, so that Γ = Ψ B.
     psi: DMatrix<f64>,
+    /// Ψ₂ = ∫₀^dt e^{A(dt−s)} (s/dt) ds, so that Λ = Ψ₂ B.
+    psi2: DMatrix<f64>,
     /// Van Loan image of each basis matrix of the symmetric n×n matrices, in (i ≤ j) order:
     /// Eᵢᵢ on the diagonal, Eᵢⱼ + Eⱼᵢ off it.
     qd_basis: Vec<DMatrix<f64>>,
@@ -142,7 +202,7 @@ impl Discretizer {
         let dt = dt_of_key(key);
         let constant_a = self.constant_a.then(|| {
             let n = a.nrows();
-            let (phi, psi) = phi_gamma(a, &DMatrix::identity(n, n), dt);
+            let (phi, psi, psi2) = phi_gamma_lambda(a, &DMatrix::identity(n, n), dt);
             let mut qd_basis = Vec::with_capacity(n * (n + 1) / 2);
             for i in 0..n {
                 for j in i..n {
@@ -152,7 +212,12 @@ impl Discretizer {
                     qd_basis.push(van_loan(a, &e, dt));
                 }
             }
-            ConstantA { phi, psi, qd_basis }
+            ConstantA {
+                phi,
+                psi,
+                psi2,
+                qd_basis,
+            }
         });
         self.cache.push(CacheEntry { key, constant_a });
         self.cache.last().expect("just pushed")
@@ -165,6 +230,7 @@ impl Discretizer {
             Some(c) => {
                 out.phi.copy_from(&c.phi);
                 c.psi.mul_to(&sys.b, &mut out.gamma);
+                c.psi2.mul_to(&sys.b, &mut out.lambda);
                 let n = sys.a.nrows();
                 // Qc = G Gᵀ, accumulated entry by entry against the cached basis.
                 out.qd.fill(0.0);
@@ -207,6 +273,7 @@ impl Discretizer {
         let c = entry.constant_a.as_ref().expect("constant-A cache entry");
         out.phi.fill(0.0);
         c.psi.mul_to(&dsys.b, &mut out.gamma);
+        c.psi2.mul_to(&dsys.b, &mut out.lambda);
         out.qd.fill(0.0);
         let n = sys.a.nrows();
         let mut k = 0;
@@ -265,6 +332,49 @@ mod tests {
             let mut cached = Discretizer::new(true);
             let c = cached.discretize(&scalar(-lam, b, g), dt);
             assert!((c.qd[(0, 0)] - qd).abs() <= 1e-12 * qd);
+        }
+    }
+
+    #[test]
+    fn first_order_hold_closed_forms() {
+        // A ramp into an integrator (ẋ = u): x(dt) = x0 + dt (u0 + u1)/2, so Λ = dt/2.
+        for dt in [0.1, 1.0, 2.5] {
+            let sys = scalar(0.0, 1.0, 0.0);
+            for d in [
+                discretize(&sys, dt),
+                Discretizer::new(true).discretize(&sys, dt),
+            ] {
+                assert!((d.gamma[(0, 0)] - dt).abs() < 1e-12 * dt);
+                assert!(
+                    (d.lambda[(0, 0)] - dt / 2.0).abs() < 1e-12 * dt,
+                    "dt {dt}: {}",
+                    d.lambda
+                );
+            }
+        }
+        // ẋ = −a x + b u with u linear over the step: Λ = b/a − b (1 − e^{−a dt}) / (a² dt).
+        let (a, b) = (3.0f64, 0.8);
+        for dt in [1e-3f64, 0.1, 1.0] {
+            // (b/a)(x − 1 + e^{−x})/x with x = a dt, summed as a series to avoid cancellation.
+            let x = a * dt;
+            let (mut term, mut sum) = (1.0f64, 0.0f64);
+            for k in 1..40 {
+                term *= -x / k as f64;
+                if k >= 2 {
+                    sum += term;
+                }
+            }
+            let want = b / a * sum / x;
+            for d in [
+                discretize(&scalar(-a, b, 0.2), dt),
+                Discretizer::new(true).discretize(&scalar(-a, b, 0.2), dt),
+            ] {
+                assert!(
+                    (d.lambda[(0, 0)] - want).abs() <= 1e-12 * want,
+                    "dt {dt}: {} vs {want}",
+                    d.lambda
+                );
+            }
         }
     }
 

@@ -19,7 +19,7 @@ use indexmap::IndexMap;
 use nalgebra::DVector;
 
 use crate::detect::{DetectConfig, Detector, FaultStatus, WindowEvidence};
-use crate::discretize::{dt_key, Discrete, Discretizer};
+use crate::discretize::{dt_key, Discrete, Discretizer, Hold};
 use crate::filter::{self, Gaussian};
 use crate::fit::{fit_window, FitOptions, FitResult};
 use crate::likelihood::{Span, Trace, WindowLikelihood, WindowPrior};
@@ -78,6 +78,8 @@ pub struct EstimatorConfig {
     pub detect: DetectConfig,
     /// Whether to publish the RTS-smoothed window.
     pub smooth: bool,
+    /// How the input moves between samples.
+    pub hold: Hold,
 }
 
 impl Default for EstimatorConfig {
@@ -90,6 +92,7 @@ impl Default for EstimatorConfig {
             fit: FitOptions::default(),
             detect: DetectConfig::default(),
             smooth: true,
+            hold: Hold::Zoh,
         }
     }
 }
@@ -188,7 +191,7 @@ impl Estimator {
         let sys = model.matrices(&model.initial());
         Estimator {
             stream: stream.to_string(),
-            lik: WindowLikelihood::new(&model),
+            lik: WindowLikelihood::new(&model).with_hold(cfg.hold),
             detector: Detector::new(detect, k),
             running: RunningFilter {
                 discretizer: Discretizer::new(!model.dependence().a),
@@ -518,7 +521,13 @@ impl Estimator {
             let mut g = prev.filtered.clone();
             let key = dt_key(self.buffer[len - 1].t - prev.t);
             rf.discretizer.discretize_into(&rf.sys, key, &mut rf.disc);
-            filter::predict(&mut g, &rf.disc, &prev.u);
+            filter::predict_hold(
+                &mut g,
+                &rf.disc,
+                self.cfg.hold,
+                &prev.u,
+                &self.buffer[len - 1].u,
+            );
             g
         };
         let newest = &self.buffer[len - 1];

@@ -64,6 +64,29 @@ pub fn predict(state: &mut Gaussian, d: &Discrete, u: &[f64]) {
     state.p = p;
 }
 
+/// Time update with a first-order hold: x⁻ = Φ x + Γ u_prev + Λ (u_next − u_prev).
+pub fn predict_foh(state: &mut Gaussian, d: &Discrete, u_prev: &[f64], u_next: &[f64]) {
+    predict(state, d, u_prev);
+    if !u_prev.is_empty() {
+        let du = DVector::from_column_slice(u_next) - DVector::from_column_slice(u_prev);
+        state.x.gemv(1.0, &d.lambda, &du, 1.0);
+    }
+}
+
+/// Time update under the given input hold; `u_next` is the input at the step's end.
+pub fn predict_hold(
+    state: &mut Gaussian,
+    d: &Discrete,
+    hold: crate::discretize::Hold,
+    u_prev: &[f64],
+    u_next: &[f64],
+) {
+    match hold {
+        crate::discretize::Hold::Zoh => predict(state, d, u_prev),
+        crate::discretize::Hold::Foh => predict_foh(state, d, u_prev, u_next),
+    }
+}
+
 /// Measurement update with y = C x + D u + v, v ~ N(0, R), in place; returns the NLL term.
 pub fn update(
     state: &mut Gaussian,

@@ -133,7 +133,7 @@ impl Problem<'_> {
         let f = self
             .lik
             .borrow_mut()
-            .nll_grad(self.model, &p, self.prior, self.span, &mut g)
+            .nll_grad(self.model, &p, self.prior, self.span, &mut g, None)
             .map_err(|e| ArgminError::msg(format!("NLL at p = {p:?}: {e}")))?;
         // Chain rule to the unconstrained coordinates: ∂f/∂zᵢ = ∂f/∂pᵢ · dpᵢ/dzᵢ.
         for ((gi, d), &zi) in g.iter_mut().zip(self.domains).zip(z) {

@@ -7,7 +7,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::discretize::{dt_key, Discrete, Discretizer};
+use crate::discretize::{dt_key, Discrete, Discretizer, Hold};
 use crate::filter::{self, FilterError, Gaussian};
 use crate::model::{Model, SystemMatrices};
 
@@ -72,6 +72,8 @@ pub struct WindowLikelihood {
     /// Sensitivities ∂x/∂pᵢ and ∂P/∂pᵢ of the filter's state.
     dx: Vec<DVector<f64>>,
     dp: Vec<DMatrix<f64>>,
+    /// How the input moves between samples.
+    hold: Hold,
 }
 
 impl WindowLikelihood {
@@ -86,7 +88,14 @@ impl WindowLikelihood {
             dsteps: vec![],
             dx: vec![],
             dp: vec![],
+            hold: Hold::Zoh,
         }
+    }
+
+    /// The same evaluator with input hold `hold`.
+    pub fn with_hold(mut self, hold: Hold) -> Self {
+        self.hold = hold;
+        self
     }
 
     /// Whether [`WindowLikelihood::nll_grad`] is exact for `model` (symbolic derivatives of the
@@ -98,6 +107,10 @@ impl WindowLikelihood {
     /// The window NLL and its gradient by p (in `grad`), by forward sensitivities of the filter:
     /// one pass carries ∂x/∂pᵢ and ∂P/∂pᵢ through every predict and update.
     ///
+    /// With `fisher`, also accumulates the window's expected (Fisher) information at p,
+    /// I_ij = Σ_k ∂rₖᵀ S⁻¹ ∂rₖ (i, j) + ½ tr(S⁻¹ ∂Sᵢ S⁻¹ ∂Sⱼ) over the NLL's samples, whose
+    /// inverse is the Cramér–Rao bound of the window.
+    ///
     /// Requires [`WindowLikelihood::has_exact_gradient`].
     pub fn nll_grad(
         &mut self,
@@ -106,7 +119,12 @@ impl WindowLikelihood {
         prior: &WindowPrior,
         span: Span<'_>,
         grad: &mut [f64],
+        mut fisher: Option<&mut DMatrix<f64>>,
     ) -> Result<f64, FilterError> {
+        if let Some(f) = fisher.as_deref_mut() {
+            *f = DMatrix::zeros(p.len(), p.len());
+        }
+        let mut sens: Vec<(DVector<f64>, DMatrix<f64>)> = Vec::new();
         let k = p.len();
         let (n, m, r) = (model.n(), model.m(), model.r());
         model.matrices_into(p, &mut self.scratch, &mut self.sys);
@@ -135,12 +153,16 @@ impl WindowLikelihood {
                 let d = &self.steps[idx].1;
                 let dd = &self.dsteps[idx];
                 let uv = DVector::from_column_slice(u_prev);
+                let u_next = DVector::from_column_slice(&span.u[step * m..(step + 1) * m]);
                 let phi_t = d.phi.transpose();
                 for i in 0..k {
                     // ∂x⁻ = ∂Φ x + Φ ∂x + ∂Γ u;  ∂P⁻ = ∂Φ P Φᵀ + Φ ∂P Φᵀ + Φ P ∂Φᵀ + ∂Qd.
                     let mut dxi = &dd[i].phi * &state.x + &d.phi * &self.dx[i];
                     if m > 0 {
                         dxi += &dd[i].gamma * &uv;
+                        if self.hold == Hold::Foh {
+                            dxi += &dd[i].lambda * (&u_next - &uv);
+                        }
                     }
                     let dphi_p_phit = &dd[i].phi * &state.p * &phi_t;
                     let mut dpi = &d.phi * &self.dp[i] * &phi_t
@@ -151,7 +173,7 @@ impl WindowLikelihood {
                     self.dx[i] = dxi;
                     self.dp[i] = dpi;
                 }
-                filter::predict(&mut state, d, u_prev);
+                filter::predict_hold(&mut state, d, self.hold, u_prev, u_next.as_slice());
             }
             let y = DVector::from_column_slice(&span.y[step * r..(step + 1) * r]);
             let u = DVector::from_column_slice(&span.u[step * m..(step + 1) * m]);
@@ -181,6 +203,7 @@ impl WindowLikelihood {
             }
             let gain = chol.solve(&pct.transpose()).transpose(); // K = P⁻Cᵀ S⁻¹
             let counts = step >= span.nll_from;
+            sens.clear();
             for i in 0..k {
                 let ds = &self.dsys[i];
                 // ∂r = −∂C x − C ∂x − ∂D u;  ∂S = ∂C P Cᵀ + C ∂P Cᵀ + C P ∂Cᵀ + ∂R.
@@ -194,6 +217,9 @@ impl WindowLikelihood {
                     // ∂(½ rᵀS⁻¹r + ½ ln det S) = (S⁻¹r)ᵀ∂r − ½ (S⁻¹r)ᵀ ∂S (S⁻¹r) + ½ tr(S⁻¹ ∂S).
                     let tr = chol.solve(&dsi).trace();
                     grad[i] += s_inv_r.dot(&dr) - 0.5 * s_inv_r.dot(&(&dsi * &s_inv_r)) + 0.5 * tr;
+                    if fisher.is_some() {
+                        sens.push((dr.clone(), dsi.clone()));
+                    }
                 }
                 // ∂K = (∂P Cᵀ + P ∂Cᵀ − K ∂S) S⁻¹.
                 let rhs = &self.dp[i] * c.transpose() + &state.p * ds.c.transpose() - &gain * &dsi;
@@ -208,6 +234,22 @@ impl WindowLikelihood {
             }
             if counts {
                 nll += term;
+                if let Some(f) = fisher.as_deref_mut() {
+                    let s_inv: Vec<(DVector<f64>, DMatrix<f64>)> = sens
+                        .iter()
+                        .map(|(dr, ds)| (chol.solve(dr), chol.solve(ds)))
+                        .collect();
+                    for i in 0..k {
+                        for j in 0..=i {
+                            let v = sens[i].0.dot(&s_inv[j].0)
+                                + 0.5 * (&s_inv[i].1 * &s_inv[j].1).trace();
+                            f[(i, j)] += v;
+                            if i != j {
+                                f[(j, i)] += v;
+                            }
+                        }
+                    }
+                }
             }
             filter::update(&mut state, &self.sys, y.as_slice(), u.as_slice())?;
         }
@@ -278,8 +320,9 @@ impl WindowLikelihood {
             };
             if let Some((t_prev, u_prev)) = from {
                 let key = dt_key(span.t[k] - t_prev);
+                let hold = self.hold;
                 let d = self.discrete(key);
-                filter::predict(&mut state, d, u_prev);
+                filter::predict_hold(&mut state, d, hold, u_prev, &span.u[k * m..(k + 1) * m]);
                 if let Some(tr) = trace.as_deref_mut() {
                     tr.phi.push(d.phi.clone());
                 }
@@ -396,7 +439,9 @@ mod tests {
             };
             for p in [[1.0, 1.0], [1.4, 7.0], [0.3, 0.9]] {
                 let mut g = [0.0; 2];
-                let f = lik.nll_grad(&model, &p, &prior, span, &mut g).unwrap();
+                let f = lik
+                    .nll_grad(&model, &p, &prior, span, &mut g, None)
+                    .unwrap();
                 let f0 = lik.nll(&model, &p, &prior, span, None).unwrap();
                 assert!((f - f0).abs() <= 1e-12 * f0.abs(), "value {f} vs {f0}");
                 for i in 0..2 {
