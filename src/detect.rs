@@ -7,7 +7,9 @@
 //!   threshold relative to the mean of its last N estimates;
 //! - `wald`: |p̂ − p_nom| / std(p̂) > z_{1−α/2};
 //! - `lrt`: the joint likelihood ratio 2·(NLL(p_nom) − NLL(p̂)) > χ²_k(1 − α) raises the stream's
-//!   fault; the Wald statistics name the parameters.
+//!   fault; while it is raised, the parameters are named by a second-stage Wald test at
+//!   `alpha_name` (the largest |z| when none passes), so a deterministic fault (θ) and a noise
+//!   fault (σ) are told apart without naming anything on a normal window.
 
 use std::collections::VecDeque;
 use std::fmt;
@@ -20,11 +22,12 @@ use statrs::distribution::{ChiSquared, ContinuousCDF, Normal};
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     /// The paper's relative threshold on p̂ (against nominal and against recent history).
-    #[default]
     Threshold,
     /// Wald test of p̂ against nominal with the fit's standard error.
     Wald,
-    /// Joint likelihood-ratio test of the nominal point; Wald tests name the parameters.
+    /// Joint likelihood-ratio test of the nominal point; Wald tests name the parameters (the
+    /// default: measured with `kfml eval`, the only rule near its nominal false-alarm rate).
+    #[default]
     Lrt,
 }
 
@@ -61,6 +64,8 @@ pub struct DetectConfig {
     pub threshold: f64,
     /// Per-window false-alarm rate of the calibrated tests.
     pub alpha: f64,
+    /// Second-stage rate of the `lrt` method's naming of parameters (after the joint test fired).
+    pub alpha_name: f64,
     /// Consecutive windows a test must fire (or be quiet) to raise (or clear) a flag.
     pub persistence: usize,
     /// History length of the threshold rule's "moved" criterion (the window N by default).
@@ -70,9 +75,10 @@ pub struct DetectConfig {
 impl Default for DetectConfig {
     fn default() -> Self {
         DetectConfig {
-            method: Method::Threshold,
+            method: Method::Lrt,
             threshold: 0.10,
             alpha: 1e-3,
+            alpha_name: 0.01,
             persistence: 1,
             history: 30,
         }
@@ -139,7 +145,10 @@ pub struct Detector {
     history: VecDeque<Vec<f64>>,
     since: Option<f64>,
     z_crit: f64,
+    z_name: f64,
     chi2_crit: f64,
+    /// |z| of each parameter on the last window (for naming under `lrt`).
+    last_z: Vec<f64>,
 }
 
 impl Detector {
@@ -147,6 +156,7 @@ impl Detector {
     pub fn new(cfg: DetectConfig, k: usize) -> Self {
         let alpha = cfg.alpha.clamp(1e-15, 0.5);
         let z_crit = Normal::standard().inverse_cdf(1.0 - alpha / 2.0);
+        let z_name = Normal::standard().inverse_cdf(1.0 - cfg.alpha_name.clamp(1e-15, 0.5) / 2.0);
         let chi2_crit = ChiSquared::new(k.max(1) as f64)
             .map(|c| c.inverse_cdf(1.0 - alpha))
             .unwrap_or(f64::INFINITY);
@@ -156,7 +166,9 @@ impl Detector {
             history: VecDeque::with_capacity(cfg.history + 1),
             since: None,
             z_crit,
+            z_name,
             chi2_crit,
+            last_z: vec![0.0; k],
             cfg,
         }
     }
@@ -178,10 +190,25 @@ impl Detector {
 
     /// The status without a new window (before the first fit, or after a failed one).
     pub fn status(&self) -> FaultStatus {
+        let active = self.since.is_some();
+        let mut deviating: Vec<bool> = self.flags.iter().map(|f| f.active).collect();
+        if self.cfg.method == Method::Lrt {
+            // Name only while the joint test holds the fault; name the most deviating parameter
+            // when no single one passes the second stage.
+            if !active {
+                deviating.iter_mut().for_each(|d| *d = false);
+            } else if !deviating.iter().any(|&d| d) {
+                if let Some(i) = (0..self.last_z.len())
+                    .max_by(|&a, &b| self.last_z[a].total_cmp(&self.last_z[b]))
+                {
+                    deviating[i] = true;
+                }
+            }
+        }
         FaultStatus {
-            active: self.since.is_some(),
+            active,
             since: self.since,
-            deviating: self.flags.iter().map(|f| f.active).collect(),
+            deviating,
         }
     }
 
@@ -205,8 +232,12 @@ impl Detector {
                         };
                         off_nominal || moved
                     }
-                    Method::Wald | Method::Lrt => match ev.std[i] {
+                    Method::Wald => match ev.std[i] {
                         Some(s) if s > 0.0 => (p - nom).abs() / s > self.z_crit,
+                        _ => false,
+                    },
+                    Method::Lrt => match ev.std[i] {
+                        Some(s) if s > 0.0 => (p - nom).abs() / s > self.z_name,
                         _ => false,
                     },
                 }
@@ -217,6 +248,12 @@ impl Detector {
     /// Takes one window's evidence and returns the decision.
     pub fn observe(&mut self, ev: WindowEvidence<'_>) -> FaultStatus {
         let fired = self.fires(&ev);
+        for (i, z) in self.last_z.iter_mut().enumerate() {
+            *z = match ev.std[i] {
+                Some(s) if s > 0.0 => (ev.estimate[i] - ev.nominal[i]).abs() / s,
+                _ => 0.0,
+            };
+        }
         let persistence = self.cfg.persistence.max(1);
         for (flag, &f) in self.flags.iter_mut().zip(&fired) {
             flag.observe(f, persistence);
@@ -264,6 +301,7 @@ mod tests {
     fn threshold_rule_against_nominal_and_history() {
         let mut d = Detector::new(
             DetectConfig {
+                method: Method::Threshold,
                 history: 3,
                 ..Default::default()
             },
@@ -336,6 +374,30 @@ mod tests {
         e.nll = Some((-100.0, -100.0 + 5.99 / 2.0));
         assert!(!d.observe(e).active);
         e.nll = Some((-100.0, -100.0 + 6.0 / 2.0));
-        assert!(d.observe(e).active);
+        let st = d.observe(e);
+        assert!(st.active);
+        // No standard errors: the joint test still names one parameter.
+        assert_eq!(st.deviating.iter().filter(|&&d| d).count(), 1);
+    }
+
+    #[test]
+    fn lrt_names_parameters_only_while_the_joint_test_fires() {
+        let cfg = DetectConfig {
+            method: Method::Lrt,
+            alpha: 1e-3,
+            alpha_name: 0.05,
+            ..Default::default()
+        };
+        let mut d = Detector::new(cfg, 2);
+        let std = [Some(0.01), Some(0.1)];
+        // θ off by 2.5 sd (passes the 5 % naming stage), σ inside: joint test quiet → nothing named.
+        let mut e = ev(0.0, &[1.025, 1.0], &std, &[1.0, 1.0]);
+        e.nll = Some((-100.0, -99.0));
+        let st = d.observe(e);
+        assert!(!st.active && st.deviating == vec![false, false]);
+        // Joint test fires: θ named, σ not.
+        e.nll = Some((-100.0, -90.0));
+        let st = d.observe(e);
+        assert!(st.active && st.deviating == vec![true, false], "{st:?}");
     }
 }

@@ -472,8 +472,32 @@ impl Estimator {
         )
     }
 
-    /// NLL of the current span at `p` (prepared by the last fit).
-    fn nll_at(&mut self, p: &[f64]) -> Option<f64> {
+    /// Expected (Fisher) information of the newest window at `p`, with the same window prior
+    /// as the fit; its inverse is the window's Cramér–Rao bound. `None` before the first full
+    /// window, for models without exact gradients, or where the filter fails at `p`.
+    pub fn fisher_at(&mut self, p: &[f64]) -> Option<nalgebra::DMatrix<f64>> {
+        if (self.seq as usize) < self.cfg.window
+            || !WindowLikelihood::has_exact_gradient(&self.model)
+        {
+            return None;
+        }
+        let (prior, nll_from) = self.prepare();
+        let span = Span {
+            t: &self.t_buf,
+            u: &self.u_buf,
+            y: &self.y_buf,
+            nll_from,
+        };
+        let mut g = vec![0.0; p.len()];
+        let mut info = nalgebra::DMatrix::zeros(p.len(), p.len());
+        self.lik
+            .nll_grad(&self.model, p, &prior, span, &mut g, Some(&mut info))
+            .ok()?;
+        Some(info)
+    }
+
+    /// NLL of the newest window at `p`, with the same window prior as the fit.
+    pub fn nll_at(&mut self, p: &[f64]) -> Option<f64> {
         let (prior, nll_from) = self.prepare();
         let span = Span {
             t: &self.t_buf,

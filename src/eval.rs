@@ -1,0 +1,479 @@
+//! Monte-Carlo evaluation (`kfml eval`): K seeded runs of a scenario through the estimator, with
+//! accuracy per regime beside the Cramér–Rao bound and the detection of every method side by side.
+//!
+//! For each run and each window from the first full one on, the estimator's p̂ and standard
+//! errors are recorded with the window NLL at p̂ and at the nominal point, and the window's
+//! expected information at the true parameters (its inverse is the Cramér–Rao bound). A window
+//! is *normal* when it ends before the first fault and *faulty* when it starts at or after the
+//! last one; windows over a change count for detection only. The three decision methods run
+//! over the same fits, so their rows differ only by the decision.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+
+use serde::Serialize;
+
+use crate::detect::{DetectConfig, Detector, Method, WindowEvidence};
+use crate::estimator::{Estimator, EstimatorConfig};
+use crate::model::Model;
+use crate::sim::{simulate, Scenario, SimError};
+
+/// One window of one run.
+#[derive(Debug, Clone)]
+struct WindowRecord {
+    t: f64,
+    t_start: f64,
+    p_hat: Vec<f64>,
+    std: Vec<Option<f64>>,
+    nll_hat: Option<f64>,
+    nll_nominal: Option<f64>,
+    /// √diag(I⁻¹) at the true parameters.
+    crlb_sd: Vec<Option<f64>>,
+    p_true: Vec<f64>,
+}
+
+/// Accuracy of one parameter in one regime.
+#[derive(Debug, Clone, Serialize)]
+pub struct ParameterAccuracy {
+    /// The parameter.
+    pub name: String,
+    /// The true value in the regime.
+    pub truth: f64,
+    /// Number of windows (all runs).
+    pub windows: usize,
+    /// Mean of p̂ − truth over all windows.
+    pub bias: f64,
+    /// Pooled across-run standard deviation of p̂ at each window index.
+    pub sd: f64,
+    /// Root-mean-square Cramér–Rao standard deviation at the truth.
+    pub crlb_sd: Option<f64>,
+    /// sd / crlb_sd.
+    pub sd_ratio: Option<f64>,
+    /// |bias| / crlb_sd.
+    pub bias_ratio: Option<f64>,
+    /// Share of windows with p̂ within ±5 % of the truth.
+    pub within_5pct: f64,
+}
+
+/// Accuracy in one regime.
+#[derive(Debug, Clone, Serialize)]
+pub struct RegimeAccuracy {
+    /// `normal` or `faulty`.
+    pub regime: String,
+    /// Per parameter.
+    pub parameters: Vec<ParameterAccuracy>,
+}
+
+/// Detection by one method.
+#[derive(Debug, Clone, Serialize)]
+pub struct DetectionRow {
+    /// The method, with its settings.
+    pub method: String,
+    /// Median delay from the fault to the first active fault, seconds (detected runs).
+    pub delay_median: Option<f64>,
+    /// 95th percentile of the delay.
+    pub delay_p95: Option<f64>,
+    /// Share of runs detected within the reference delay given to the evaluation.
+    pub detected_share: f64,
+    /// Runs in which the fault was never raised after it happened.
+    pub misses: usize,
+    /// Share of normal windows with an active fault.
+    pub false_alarm_rate: f64,
+    /// Per changed parameter: median delay until that parameter is named.
+    pub named_delay_median: Vec<(String, Option<f64>)>,
+    /// Per unchanged parameter: share of faulty windows in which it is (wrongly) named.
+    pub misnamed_share: Vec<(String, f64)>,
+}
+
+/// The evaluation's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    /// The scenario's name or file.
+    pub scenario: String,
+    /// Number of runs.
+    pub runs: usize,
+    /// Window length N.
+    pub window: usize,
+    /// Estimator settings, as text.
+    pub settings: String,
+    /// Time of the first fault.
+    pub fault_time: Option<f64>,
+    /// Accuracy per regime.
+    pub accuracy: Vec<RegimeAccuracy>,
+    /// Detection per method.
+    pub detection: Vec<DetectionRow>,
+    /// Fits that did not converge, all runs.
+    pub failed_fits: u64,
+}
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalConfig {
+    /// Estimator settings (its own detection is replaced by the methods below).
+    pub estimator: EstimatorConfig,
+    /// The decision methods to compare (with their settings).
+    pub methods: Vec<DetectConfig>,
+    /// Seeds of the runs.
+    pub seeds: Vec<u64>,
+    /// Worker threads.
+    pub threads: usize,
+}
+
+/// Runs one seed and records its windows.
+fn run_one(
+    model: &Arc<Model>,
+    scenario: &Scenario,
+    cfg: &EstimatorConfig,
+    seed: u64,
+) -> Result<(Vec<WindowRecord>, u64), SimError> {
+    let data = simulate(model, scenario, seed)?;
+    let mut est = Estimator::new("eval", model.clone(), cfg.clone());
+    let (m, r, np) = (model.m(), model.r(), model.n_params());
+    let nominal = model.nominal();
+    let p_true = data
+        .p
+        .as_ref()
+        .expect("the simulator records the true parameters");
+    let mut out = vec![];
+    for k in 0..data.len() {
+        let e = est
+            .step(
+                data.t[k],
+                &data.u[k * m..(k + 1) * m],
+                &data.y[k * r..(k + 1) * r],
+                true,
+            )
+            .expect("simulated samples are valid");
+        let Some(fit) = &e.fit else { continue };
+        let truth = p_true[k * np..(k + 1) * np].to_vec();
+        let crlb_sd = match est.fisher_at(&truth).and_then(|i| i.cholesky()) {
+            Some(ch) => {
+                let cov = ch.inverse();
+                (0..np).map(|i| Some(cov[(i, i)].sqrt())).collect()
+            }
+            None => vec![None; np],
+        };
+        out.push(WindowRecord {
+            t: e.t,
+            t_start: e.window.t_start,
+            p_hat: e.parameters.values().copied().collect(),
+            std: e.std.values().copied().collect(),
+            nll_hat: fit.nll,
+            nll_nominal: est.nll_at(&nominal),
+            crlb_sd,
+            p_true: truth,
+        });
+    }
+    Ok((out, est.failed_fits()))
+}
+
+fn percentile(v: &mut [f64], q: f64) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let idx = ((v.len() - 1) as f64 * q).round() as usize;
+    Some(v[idx])
+}
+
+/// The label of a decision method with its settings.
+pub fn method_label(d: &DetectConfig) -> String {
+    let base = match d.method {
+        Method::Threshold => format!("threshold {:.0}% (paper)", d.threshold * 100.0),
+        Method::Wald => format!("wald α={}", d.alpha),
+        Method::Lrt => format!("lrt α={} (naming α={})", d.alpha, d.alpha_name),
+    };
+    if d.persistence > 1 {
+        format!("{base}, persistence {}", d.persistence)
+    } else {
+        base
+    }
+}
+
+/// Runs the evaluation; `progress` is called once per finished run.
+pub fn evaluate(
+    model: &Arc<Model>,
+    scenario: &Scenario,
+    cfg: &EvalConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Result<EvalReport, SimError> {
+    let runs: Mutex<Vec<Option<(Vec<WindowRecord>, u64)>>> =
+        Mutex::new(vec![None; cfg.seeds.len()]);
+    let next = AtomicUsize::new(0);
+    let error: Mutex<Option<SimError>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..cfg.threads.max(1) {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= cfg.seeds.len() {
+                    break;
+                }
+                match run_one(model, scenario, &cfg.estimator, cfg.seeds[i]) {
+                    Ok(r) => runs.lock().expect("no poisoned lock")[i] = Some(r),
+                    Err(e) => *error.lock().expect("no poisoned lock") = Some(e),
+                }
+                progress();
+            });
+        }
+    });
+    if let Some(e) = error.into_inner().expect("no poisoned lock") {
+        return Err(e);
+    }
+    let runs: Vec<(Vec<WindowRecord>, u64)> = runs
+        .into_inner()
+        .expect("no poisoned lock")
+        .into_iter()
+        .flatten()
+        .collect();
+    let failed_fits = runs.iter().map(|r| r.1).sum();
+    let runs: Vec<Vec<WindowRecord>> = runs.into_iter().map(|r| r.0).collect();
+
+    let names = model.parameter_names();
+    let np = names.len();
+    let t_first = scenario.faults.iter().map(|f| f.t).reduce(f64::min);
+    let t_last = scenario.faults.iter().map(|f| f.t).reduce(f64::max);
+    let eps = 1e-9;
+    let is_normal = |w: &WindowRecord| t_first.is_none_or(|tf| w.t < tf - eps);
+    let is_faulty = |w: &WindowRecord| t_last.is_some_and(|tl| w.t_start >= tl - eps);
+
+    let mut accuracy = vec![];
+    for (regime, select) in [
+        ("normal", &is_normal as &dyn Fn(&WindowRecord) -> bool),
+        ("faulty", &is_faulty),
+    ] {
+        let mut params = vec![];
+        for i in 0..np {
+            // Group by window index (the same M in every run) for the across-run spread.
+            let n_idx = runs.iter().map(Vec::len).max().unwrap_or(0);
+            let (mut sum_var, mut n_var, mut crlb2, mut n_crlb) = (0.0, 0usize, 0.0, 0usize);
+            let (mut bias, mut n, mut within, mut truth) = (0.0, 0usize, 0usize, f64::NAN);
+            for idx in 0..n_idx {
+                let ws: Vec<&WindowRecord> = runs
+                    .iter()
+                    .filter_map(|r| r.get(idx))
+                    .filter(|w| select(w))
+                    .collect();
+                if ws.is_empty() {
+                    continue;
+                }
+                let vals: Vec<f64> = ws.iter().map(|w| w.p_hat[i]).collect();
+                let mean = vals.iter().sum::<f64>() / vals.len() as f64;
+                if vals.len() > 1 {
+                    sum_var += vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>()
+                        / (vals.len() - 1) as f64;
+                    n_var += 1;
+                }
+                for w in &ws {
+                    truth = w.p_true[i];
+                    bias += w.p_hat[i] - w.p_true[i];
+                    n += 1;
+                    if ((w.p_hat[i] - w.p_true[i]) / w.p_true[i]).abs() <= 0.05 {
+                        within += 1;
+                    }
+                    if let Some(c) = w.crlb_sd[i] {
+                        crlb2 += c * c;
+                        n_crlb += 1;
+                    }
+                }
+            }
+            if n == 0 {
+                continue;
+            }
+            let bias = bias / n as f64;
+            let sd = if n_var > 0 {
+                (sum_var / n_var as f64).sqrt()
+            } else {
+                f64::NAN
+            };
+            let crlb_sd = (n_crlb > 0).then(|| (crlb2 / n_crlb as f64).sqrt());
+            params.push(ParameterAccuracy {
+                name: names[i].to_string(),
+                truth,
+                windows: n,
+                bias,
+                sd,
+                crlb_sd,
+                sd_ratio: crlb_sd.map(|c| sd / c),
+                bias_ratio: crlb_sd.map(|c| bias.abs() / c),
+                within_5pct: within as f64 / n as f64,
+            });
+        }
+        if !params.is_empty() {
+            accuracy.push(RegimeAccuracy {
+                regime: regime.into(),
+                parameters: params,
+            });
+        }
+    }
+
+    // Which parameters change at the (first) fault.
+    let nominal = model.nominal();
+    let changed: Vec<bool> = (0..np)
+        .map(|i| {
+            scenario.faults.iter().any(|f| {
+                f.parameters
+                    .iter()
+                    .any(|(n, v)| n == names[i] && (*v - nominal[i]).abs() > 0.0)
+            })
+        })
+        .collect();
+    let mut detection = vec![];
+    for dcfg in &cfg.methods {
+        let (mut delays, mut misses, mut fa, mut n_normal) = (vec![], 0usize, 0usize, 0usize);
+        let mut named: Vec<Vec<f64>> = vec![vec![]; np];
+        let (mut misnamed, mut n_faulty) = (vec![0usize; np], 0usize);
+        for run in &runs {
+            let mut det = Detector::new(
+                DetectConfig {
+                    history: cfg.estimator.window,
+                    ..dcfg.clone()
+                },
+                np,
+            );
+            let mut first: Option<f64> = None;
+            let mut first_named: Vec<Option<f64>> = vec![None; np];
+            for w in run {
+                let ev = WindowEvidence {
+                    t: w.t,
+                    estimate: &w.p_hat,
+                    std: &w.std,
+                    nominal: &nominal,
+                    nll: w.nll_hat.zip(w.nll_nominal),
+                };
+                let st = det.observe(ev);
+                if is_normal(w) {
+                    n_normal += 1;
+                    fa += st.active as usize;
+                }
+                if let Some(tf) = t_first {
+                    if w.t >= tf - eps {
+                        if st.active && first.is_none() {
+                            first = Some(w.t - tf);
+                        }
+                        for i in 0..np {
+                            if st.deviating[i] && first_named[i].is_none() {
+                                first_named[i] = Some(w.t - tf);
+                            }
+                        }
+                    }
+                }
+                if is_faulty(w) {
+                    n_faulty += 1;
+                    for i in 0..np {
+                        if !changed[i] && st.deviating[i] {
+                            misnamed[i] += 1;
+                        }
+                    }
+                }
+            }
+            match first {
+                Some(d) => delays.push(d),
+                None if t_first.is_some() => misses += 1,
+                None => {}
+            }
+            for i in 0..np {
+                if let Some(d) = first_named[i] {
+                    named[i].push(d);
+                }
+            }
+        }
+        let detected = delays.len();
+        detection.push(DetectionRow {
+            method: method_label(dcfg),
+            delay_median: percentile(&mut delays.clone(), 0.5),
+            delay_p95: percentile(&mut delays, 0.95),
+            detected_share: detected as f64 / runs.len().max(1) as f64,
+            misses,
+            false_alarm_rate: fa as f64 / n_normal.max(1) as f64,
+            named_delay_median: (0..np)
+                .filter(|&i| changed[i])
+                .map(|i| (names[i].to_string(), percentile(&mut named[i], 0.5)))
+                .collect(),
+            misnamed_share: (0..np)
+                .filter(|&i| !changed[i])
+                .map(|i| {
+                    (
+                        names[i].to_string(),
+                        misnamed[i] as f64 / n_faulty.max(1) as f64,
+                    )
+                })
+                .collect(),
+        });
+    }
+    Ok(EvalReport {
+        scenario: scenario
+            .name
+            .clone()
+            .unwrap_or_else(|| scenario.origin.clone()),
+        runs: runs.len(),
+        window: cfg.estimator.window,
+        settings: format!(
+            "prior {}, hold {}, N {}",
+            cfg.estimator.prior, cfg.estimator.hold, cfg.estimator.window
+        ),
+        fault_time: t_first,
+        accuracy,
+        detection,
+        failed_fits,
+    })
+}
+
+impl EvalReport {
+    /// The report as a text table.
+    pub fn table(&self) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "scenario {}: {} runs, {}; failed fits {}",
+            self.scenario, self.runs, self.settings, self.failed_fits
+        );
+        let _ = writeln!(s, "\n| regime | parameter | truth | windows | bias | sd | CRLB sd | sd/CRLB | abs(bias)/CRLB | within ±5 % |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
+        let f = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.4}"));
+        for r in &self.accuracy {
+            for p in &r.parameters {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} | {:+.4} | {:.4} | {} | {} | {} | {:.1} % |",
+                    r.regime,
+                    p.name,
+                    p.truth,
+                    p.windows,
+                    p.bias,
+                    p.sd,
+                    f(p.crlb_sd),
+                    f(p.sd_ratio),
+                    f(p.bias_ratio),
+                    100.0 * p.within_5pct
+                );
+            }
+        }
+        let _ = writeln!(s, "\n| method | delay median [s] | delay p95 [s] | misses | false alarms / normal window | named (median delay) | wrongly named share |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+        for d in &self.detection {
+            let named: Vec<String> = d
+                .named_delay_median
+                .iter()
+                .map(|(n, v)| format!("{n} {}", f(*v)))
+                .collect();
+            let mis: Vec<String> = d
+                .misnamed_share
+                .iter()
+                .map(|(n, v)| format!("{n} {:.1} %", 100.0 * v))
+                .collect();
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {:.2} % | {} | {} |",
+                d.method,
+                f(d.delay_median),
+                f(d.delay_p95),
+                d.misses,
+                100.0 * d.false_alarm_rate,
+                named.join(", "),
+                mis.join(", ")
+            );
+        }
+        s
+    }
+}
