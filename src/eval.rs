@@ -477,3 +477,88 @@ impl EvalReport {
         s
     }
 }
+
+/// The `kfml eval` command line.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// The scenario file.
+    #[arg(long)]
+    pub scenario: std::path::PathBuf,
+    /// Number of seeded runs (seeds 1..=K).
+    #[arg(long, default_value_t = 40)]
+    pub seeds: u64,
+    /// Worker threads (default: the machine's cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Where to write the report as JSON (default out/eval-<scenario>.json).
+    #[arg(long)]
+    pub json: Option<std::path::PathBuf>,
+    #[command(flatten)]
+    /// Estimator flags (window, prior, hold, detection settings of the first row).
+    pub estimator: crate::cli::EstimatorArgs,
+}
+
+/// Runs `kfml eval`: prints the table and writes the JSON report.
+pub fn run_cli(args: &EvalArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use std::io::IsTerminal;
+    let (scenario, model) = crate::io::load_scenario(&args.scenario)?;
+    // The scenario's suggestions (window, hold) first, then the flags.
+    let mut base = EstimatorConfig::default();
+    if let Some(n) = scenario.window {
+        base.window = n;
+        base.detect.history = n;
+    }
+    if let Some(h) = scenario.hold {
+        base.hold = h;
+    }
+    let estimator = args.estimator.apply(base);
+    let chosen = estimator.detect.clone();
+    let mut methods = vec![chosen.clone()];
+    for m in [Method::Lrt, Method::Wald, Method::Threshold] {
+        if m != chosen.method {
+            methods.push(DetectConfig {
+                method: m,
+                ..chosen.clone()
+            });
+        }
+    }
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
+    let cfg = EvalConfig {
+        estimator,
+        methods,
+        seeds: (1..=args.seeds).collect(),
+        threads,
+    };
+    let bar = if std::io::stderr().is_terminal() {
+        let b = indicatif::ProgressBar::new(args.seeds);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} runs, {elapsed} (eta {eta})",
+            )
+            .expect("valid template"),
+        );
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let report = evaluate(&model, &scenario, &cfg, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    print!("{}", report.table());
+    let path = args.json.clone().unwrap_or_else(|| {
+        let stem = args
+            .scenario
+            .file_stem()
+            .map_or("scenario".into(), |s| s.to_string_lossy().into_owned());
+        std::path::PathBuf::from(format!("out/eval-{stem}.json"))
+    });
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    eprintln!("report written to {}", path.display());
+    Ok(())
+}

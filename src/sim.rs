@@ -237,6 +237,9 @@ pub struct Scenario {
     pub substeps: usize,
     /// Suggested estimator window N.
     pub window: Option<usize>,
+    /// Suggested input hold of the estimator (how the scenario's input moves between samples:
+    /// `zoh` for steps at sample times, `foh` for smooth signals).
+    pub hold: Option<crate::discretize::Hold>,
     /// One signal per model input.
     pub input: Inputs,
     /// The parameter schedule, in file order.
@@ -253,6 +256,7 @@ const SCENARIO_KEYS: &[&str] = &[
     "dt",
     "substeps",
     "window",
+    "hold",
     "input",
     "faults",
     "jitter",
@@ -512,6 +516,12 @@ impl Scenario {
             .get("window")
             .map(|v| ps.positive_integer(v, "window"))
             .transpose()?;
+        let hold = text_field("hold")?
+            .map(|h| {
+                h.parse::<crate::discretize::Hold>()
+                    .map_err(|e| ps.err("hold", e))
+            })
+            .transpose()?;
         let jitter = ps.optional(top, "", "jitter", 0.0)?;
         if jitter < 0.0 || jitter > MAX_JITTER_FRACTION * dt {
             return Err(ps.err(
@@ -582,6 +592,7 @@ impl Scenario {
             dt,
             substeps,
             window,
+            hold,
             input,
             faults,
             jitter,
