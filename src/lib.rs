@@ -48,6 +48,7 @@
 //! the corrected A(4,3) entry of the robot joint, and a second window prior (`refilter`, the
 //! default) that does not lag behind parameter changes like the paper's (`running`).
 pub mod cli;
+pub mod config;
 pub mod data;
 pub mod detect;
 pub mod discretize;
@@ -61,6 +62,7 @@ pub mod model;
 pub mod sim;
 pub mod smoother;
 pub mod wire;
+pub mod zenoh_args;
 
 #[cfg(test)]
 pub(crate) mod testdata;

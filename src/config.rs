@@ -1,0 +1,534 @@
+//! The daemon's configuration: the `kfml serve -c kfml.json` file, merged with the command line.
+//!
+//! Precedence: built-in defaults < the config file < command-line flags. The file is JSON, read
+//! with `deny_unknown_fields`, so a misspelt key is an error that names the file and the key.
+//! Paths in the file (`model`, `zenoh_config`) are relative to the file's directory.
+//!
+//! Keys (all optional; defaults in brackets):
+//! - `model` — the model file every stream uses [none: `--model` is then required];
+//! - `prefix` — the key prefix of every topic [`kfml`];
+//! - `max_streams` — streams the daemon keeps state for; samples of further streams are refused
+//!   and counted [1024];
+//! - `input_wait_ms` — how long a measurement waits (wall clock, from its arrival) for the
+//!   input it needs before the last input is held [100];
+//! - `input_pairing` — which input a measurement at t_k waits for: `current` (one with
+//!   timestamp ≥ t_k, exact for the estimator's zero-order hold) or `previous` (≥ t_{k−1}, the
+//!   literal rule of SPEC §4) [`current`];
+//! - `max_payload_bytes` — larger samples are rejected before parsing [65536];
+//! - `max_queue` — accepted measurements waiting per stream beyond which new ones are refused
+//!   as `queue_full` [100000];
+//! - `workers` — fit workers, 0 = one per core [0];
+//! - `drain_timeout_ms` — at shutdown, how long in-flight fits may take to finish and publish
+//!   [5000];
+//! - `zenoh_config` — a Zenoh config file (JSON5) used when `--zenoh-config` is not given;
+//! - `estimator` — `window` [30], `prior` (`running`|`refilter`) [`refilter`], `lead_in`
+//!   [null = window], `inflate` [10], `detect` (`threshold`|`wald`|`lrt`) [`threshold`],
+//!   `threshold` [0.10], `alpha` [0.001], `persistence` [1], `max_iters` [100], `tol_grad`
+//!   [1e-5], `smooth` [true]. Unset keys keep [`EstimatorConfig::default`].
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+use crate::cli::EstimatorArgs;
+use crate::detect::Method;
+use crate::estimator::{EstimatorConfig, PriorMode};
+use crate::io::{load_model, read_text};
+use crate::model::Model;
+use crate::zenoh_args::ZenohArgs;
+
+/// Default key prefix.
+pub const DEFAULT_PREFIX: &str = "kfml";
+/// Default `max_streams`.
+pub const DEFAULT_MAX_STREAMS: usize = 1024;
+/// Default `input_wait_ms`.
+pub const DEFAULT_INPUT_WAIT_MS: u64 = 100;
+/// Default `max_payload_bytes` (64 KiB).
+pub const DEFAULT_MAX_PAYLOAD_BYTES: usize = 64 * 1024;
+/// Default `max_queue`.
+pub const DEFAULT_MAX_QUEUE: usize = 100_000;
+/// Default `drain_timeout_ms`.
+pub const DEFAULT_DRAIN_TIMEOUT_MS: u64 = 5000;
+
+/// Which input a measurement at t_k waits for before it is processed (SPEC §4 pairing rule).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InputPairing {
+    /// An input with timestamp ≥ t_k: the input in force at t_k is then known for sure, which
+    /// is what `Estimator::step(t_k, u_k, …)` stores for the next interval (and D u_k needs).
+    #[default]
+    Current,
+    /// An input with timestamp ≥ t_{k−1} (SPEC §4 literally): one sample less latency when a
+    /// controller publishes u_k after y_k, but u_k may then be stale by one sample.
+    Previous,
+}
+
+/// The estimator part of the config file.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorSettings {
+    /// Window length N.
+    pub window: Option<usize>,
+    /// Window prior.
+    pub prior: Option<PriorMode>,
+    /// Lead-in L of the refilter prior.
+    pub lead_in: Option<usize>,
+    /// Covariance inflation at the start of the lead-in.
+    pub inflate: Option<f64>,
+    /// Fault decision method.
+    pub detect: Option<Method>,
+    /// Relative band of the threshold rule.
+    pub threshold: Option<f64>,
+    /// False-alarm rate of the wald and lrt tests.
+    pub alpha: Option<f64>,
+    /// Windows to raise or clear a fault.
+    pub persistence: Option<usize>,
+    /// BFGS iteration cap.
+    pub max_iters: Option<u64>,
+    /// BFGS gradient tolerance.
+    pub tol_grad: Option<f64>,
+    /// Whether estimates carry the smoothed window.
+    pub smooth: Option<bool>,
+}
+
+impl EstimatorSettings {
+    /// These settings applied over `base`.
+    pub fn apply(&self, mut base: EstimatorConfig) -> EstimatorConfig {
+        if let Some(n) = self.window {
+            base.window = n;
+            base.detect.history = n;
+        }
+        if let Some(p) = self.prior {
+            base.prior = p;
+        }
+        if self.lead_in.is_some() {
+            base.lead_in = self.lead_in;
+        }
+        if let Some(v) = self.inflate {
+            base.inflate = v;
+        }
+        if let Some(m) = self.detect {
+            base.detect.method = m;
+        }
+        if let Some(v) = self.threshold {
+            base.detect.threshold = v;
+        }
+        if let Some(v) = self.alpha {
+            base.detect.alpha = v;
+        }
+        if let Some(v) = self.persistence {
+            base.detect.persistence = v;
+        }
+        if let Some(v) = self.max_iters {
+            base.fit.max_iters = v;
+        }
+        if let Some(v) = self.tol_grad {
+            base.fit.tol_grad = v;
+        }
+        if let Some(v) = self.smooth {
+            base.smooth = v;
+        }
+        base
+    }
+}
+
+/// The config file, as written (`kfml serve -c FILE`).
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConfigFile {
+    /// Model file, relative to the config file's directory.
+    pub model: Option<PathBuf>,
+    /// Key prefix.
+    pub prefix: Option<String>,
+    /// Streams with state; the rest are refused.
+    pub max_streams: Option<usize>,
+    /// Wait for a measurement's input, ms.
+    pub input_wait_ms: Option<u64>,
+    /// Which input a measurement waits for.
+    pub input_pairing: Option<InputPairing>,
+    /// Largest accepted payload, bytes.
+    pub max_payload_bytes: Option<usize>,
+    /// Largest per-stream queue of accepted measurements.
+    pub max_queue: Option<usize>,
+    /// Fit workers (0 = one per core).
+    pub workers: Option<usize>,
+    /// Time allowed at shutdown for in-flight fits, ms.
+    pub drain_timeout_ms: Option<u64>,
+    /// Zenoh config file, relative to the config file's directory.
+    pub zenoh_config: Option<PathBuf>,
+    /// Estimator settings.
+    #[serde(default)]
+    pub estimator: EstimatorSettings,
+}
+
+impl ConfigFile {
+    /// Parses config text; `origin` names it in errors.
+    pub fn from_json(text: &str, origin: &str) -> Result<ConfigFile> {
+        serde_json::from_str(text).with_context(|| format!("{origin}: invalid config"))
+    }
+
+    /// Reads a config file; relative paths in it are resolved against its directory.
+    pub fn load(path: &Path) -> Result<ConfigFile> {
+        let mut file = ConfigFile::from_json(&read_text(path)?, &path.display().to_string())?;
+        let dir = path.parent().unwrap_or(Path::new(""));
+        file.model = file.model.map(|p| dir.join(p));
+        file.zenoh_config = file.zenoh_config.map(|p| dir.join(p));
+        Ok(file)
+    }
+}
+
+/// Everything `kfml serve` takes (clap `#[command(flatten)]`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeArgs {
+    /// The daemon's config file (JSON); flags override it.
+    #[arg(short = 'c', long = "config", value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// The model file (overrides the config's `model`).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Key prefix of every topic (default kfml).
+    #[arg(long)]
+    pub prefix: Option<String>,
+    /// Most streams with state; samples of further streams are refused and counted.
+    #[arg(long)]
+    pub max_streams: Option<usize>,
+    /// Wall-clock wait (ms) of a measurement for its input, then the last input is held.
+    #[arg(long)]
+    pub input_wait_ms: Option<u64>,
+    /// Which input a measurement at t_k waits for: current (≥ t_k) or previous (≥ t_{k−1}).
+    #[arg(long, value_parser = parse_pairing)]
+    pub input_pairing: Option<InputPairing>,
+    /// Largest accepted sample payload, bytes.
+    #[arg(long)]
+    pub max_payload_bytes: Option<usize>,
+    /// Fit workers (0 = one per core).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    #[command(flatten)]
+    #[allow(missing_docs)]
+    pub estimator: EstimatorArgs,
+    #[command(flatten)]
+    #[allow(missing_docs)]
+    pub zenoh: ZenohArgs,
+}
+
+fn parse_pairing(s: &str) -> Result<InputPairing, String> {
+    match s {
+        "current" => Ok(InputPairing::Current),
+        "previous" => Ok(InputPairing::Previous),
+        _ => Err(format!(
+            "unknown input pairing {s:?} (expected current or previous)"
+        )),
+    }
+}
+
+/// The daemon's resolved settings (what [`crate::service::run`] takes).
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    /// The model of every stream.
+    pub model: Arc<Model>,
+    /// Every stream's estimator settings.
+    pub estimator: EstimatorConfig,
+    /// Key prefix (one or more key chunks, no wildcards).
+    pub prefix: String,
+    /// Streams with state.
+    pub max_streams: usize,
+    /// Wait of a measurement for its input.
+    pub input_wait: Duration,
+    /// Which input a measurement waits for.
+    pub input_pairing: InputPairing,
+    /// Largest accepted payload, bytes.
+    pub max_payload_bytes: usize,
+    /// Largest per-stream queue of accepted measurements.
+    pub max_queue: usize,
+    /// Fit workers (≥ 1).
+    pub workers: usize,
+    /// Time allowed at shutdown for in-flight fits.
+    pub drain_timeout: Duration,
+    /// The Zenoh session's config.
+    pub zenoh: zenoh::Config,
+}
+
+/// Number of cores (at least 1).
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+impl ServeConfig {
+    /// Defaults for `model`, with the given Zenoh config.
+    pub fn new(model: Arc<Model>, zenoh: zenoh::Config) -> ServeConfig {
+        ServeConfig {
+            model,
+            estimator: EstimatorConfig::default(),
+            prefix: DEFAULT_PREFIX.to_string(),
+            max_streams: DEFAULT_MAX_STREAMS,
+            input_wait: Duration::from_millis(DEFAULT_INPUT_WAIT_MS),
+            input_pairing: InputPairing::default(),
+            max_payload_bytes: DEFAULT_MAX_PAYLOAD_BYTES,
+            max_queue: DEFAULT_MAX_QUEUE,
+            workers: cores(),
+            drain_timeout: Duration::from_millis(DEFAULT_DRAIN_TIMEOUT_MS),
+            zenoh,
+        }
+    }
+
+    /// The config of `kfml serve`: defaults < the `-c` file < the flags. Every error names
+    /// the file and field, or the flag, that is wrong.
+    pub fn from_args(args: &ServeArgs) -> Result<ServeConfig> {
+        let file = match &args.config {
+            Some(p) => ConfigFile::load(p)?,
+            None => ConfigFile::default(),
+        };
+        // Where a setting came from, for error messages: the flag, else the file's field.
+        let origin = |field: &str, flag_set: bool, flag: &str| -> String {
+            match (&args.config, flag_set) {
+                (_, true) => flag.to_string(),
+                (Some(p), false) => format!("{}: field {field}", p.display()),
+                (None, false) => field.to_string(),
+            }
+        };
+        let model_path = match (&args.model, &file.model) {
+            (Some(p), _) => p.clone(),
+            (None, Some(p)) => p.clone(),
+            (None, None) => bail!("no model: give --model FILE, or -c CONFIG with a \"model\""),
+        };
+        let model = load_model(&model_path)
+            .with_context(|| origin("model", args.model.is_some(), "--model"))?;
+        let zenoh = args
+            .zenoh
+            .to_config_with(file.zenoh_config.as_deref())
+            .context("Zenoh settings")?;
+        let mut c = ServeConfig::new(model, zenoh);
+        c.estimator = args
+            .estimator
+            .apply(file.estimator.apply(EstimatorConfig::default()));
+        if let Some(v) = args.prefix.clone().or(file.prefix.clone()) {
+            c.prefix = v;
+        }
+        if let Some(v) = args.max_streams.or(file.max_streams) {
+            c.max_streams = v;
+        }
+        if let Some(v) = args.input_wait_ms.or(file.input_wait_ms) {
+            c.input_wait = Duration::from_millis(v);
+        }
+        if let Some(v) = args.input_pairing.or(file.input_pairing) {
+            c.input_pairing = v;
+        }
+        if let Some(v) = args.max_payload_bytes.or(file.max_payload_bytes) {
+            c.max_payload_bytes = v;
+        }
+        if let Some(v) = file.max_queue {
+            c.max_queue = v;
+        }
+        if let Some(v) = args.workers.or(file.workers) {
+            c.workers = if v == 0 { cores() } else { v };
+        }
+        if let Some(v) = file.drain_timeout_ms {
+            c.drain_timeout = Duration::from_millis(v);
+        }
+        let e = &args.estimator;
+        c.validate(|field| {
+            let flag_set = match field {
+                "prefix" => args.prefix.is_some(),
+                "max_streams" => args.max_streams.is_some(),
+                "max_payload_bytes" => args.max_payload_bytes.is_some(),
+                "estimator.window" => e.window.is_some(),
+                "estimator.inflate" => e.inflate.is_some(),
+                "estimator.threshold" => e.threshold.is_some(),
+                "estimator.alpha" => e.alpha.is_some(),
+                "estimator.persistence" => e.persistence.is_some(),
+                "estimator.max_iters" => e.max_iters.is_some(),
+                _ => false,
+            };
+            let flag = format!(
+                "--{}",
+                field.trim_start_matches("estimator.").replace('_', "-")
+            );
+            origin(field, flag_set, &flag)
+        })?;
+        Ok(c)
+    }
+
+    /// Checks the settings; `origin(field)` says where a field's value came from.
+    pub fn validate(&self, origin: impl Fn(&str) -> String) -> Result<()> {
+        let fail =
+            |field: &str, reason: String| -> Result<()> { bail!("{}: {reason}", origin(field)) };
+        if let Err(reason) = validate_prefix(&self.prefix) {
+            fail("prefix", reason)?;
+        }
+        if self.max_streams == 0 {
+            fail("max_streams", "must be at least 1".into())?;
+        }
+        if self.max_payload_bytes < 64 {
+            fail(
+                "max_payload_bytes",
+                format!("{} is too small (at least 64)", self.max_payload_bytes),
+            )?;
+        }
+        if self.max_queue == 0 {
+            fail("max_queue", "must be at least 1".into())?;
+        }
+        let e = &self.estimator;
+        if e.window == 0 {
+            fail("estimator.window", "must be at least 1".into())?;
+        }
+        if !(e.inflate.is_finite() && e.inflate >= 1.0) {
+            fail(
+                "estimator.inflate",
+                format!("{} must be a number ≥ 1", e.inflate),
+            )?;
+        }
+        let d = &e.detect;
+        if !(d.threshold.is_finite() && d.threshold > 0.0) {
+            fail(
+                "estimator.threshold",
+                format!("{} must be a positive number", d.threshold),
+            )?;
+        }
+        if !(d.alpha > 0.0 && d.alpha < 0.5) {
+            fail(
+                "estimator.alpha",
+                format!("{} must be in (0, 0.5)", d.alpha),
+            )?;
+        }
+        if d.persistence == 0 {
+            fail("estimator.persistence", "must be at least 1".into())?;
+        }
+        if e.fit.max_iters == 0 {
+            fail("estimator.max_iters", "must be at least 1".into())?;
+        }
+        if !(e.fit.tol_grad.is_finite() && e.fit.tol_grad > 0.0) {
+            fail(
+                "estimator.tol_grad",
+                format!("{} must be a positive number", e.fit.tol_grad),
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// Checks a key prefix: one or more key chunks, no wildcards, no `#`, `?`, `$` or empty chunk.
+pub fn validate_prefix(prefix: &str) -> Result<(), String> {
+    if prefix.is_empty() {
+        return Err("the prefix is empty".into());
+    }
+    for chunk in prefix.split('/') {
+        if let Err(r) = validate_chunk(chunk) {
+            return Err(format!("prefix {prefix:?}: {r}"));
+        }
+    }
+    Ok(())
+}
+
+/// Longest stream id accepted, bytes.
+pub const MAX_STREAM_ID_BYTES: usize = 255;
+
+/// Checks one key chunk (a stream id): not empty, no `/ * $ # ?`, no leading `@` (Zenoh's
+/// verbatim chunks, which wildcards never match), at most [`MAX_STREAM_ID_BYTES`] bytes.
+pub fn validate_chunk(chunk: &str) -> Result<(), String> {
+    if chunk.is_empty() {
+        return Err("empty key chunk".into());
+    }
+    if chunk.len() > MAX_STREAM_ID_BYTES {
+        return Err(format!(
+            "key chunk of {} bytes (at most {MAX_STREAM_ID_BYTES})",
+            chunk.len()
+        ));
+    }
+    if let Some(c) = chunk
+        .chars()
+        .find(|c| matches!(c, '/' | '*' | '$' | '#' | '?'))
+    {
+        return Err(format!("{chunk:?} contains {c:?}"));
+    }
+    if chunk.starts_with('@') {
+        return Err(format!("{chunk:?} starts with '@'"));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn repo(p: &str) -> String {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join(p)
+            .display()
+            .to_string()
+    }
+
+    #[derive(clap::Parser)]
+    struct Cmd {
+        #[command(flatten)]
+        serve: ServeArgs,
+    }
+
+    fn args(flags: &[&str]) -> ServeArgs {
+        use clap::Parser;
+        let argv = std::iter::once("serve").chain(flags.iter().copied());
+        Cmd::try_parse_from(argv).unwrap().serve
+    }
+
+    #[test]
+    fn shipped_config_loads_with_its_model() {
+        let c = ServeConfig::from_args(&args(&["-c", &repo("config/kfml.json")])).unwrap();
+        assert_eq!(c.model.name, "robot-joint");
+        assert_eq!(c.estimator.window, 30);
+        assert_eq!(c.prefix, "kfml");
+        assert_eq!(c.max_streams, 1024);
+        assert_eq!(c.max_payload_bytes, 65536);
+        assert!(c.workers >= 1);
+    }
+
+    #[test]
+    fn unknown_key_names_file_and_field() {
+        let e = ConfigFile::from_json(r#"{"estimator": {"windw": 3}}"#, "x/kfml.json").unwrap_err();
+        let msg = format!("{e:#}");
+        assert!(
+            msg.contains("x/kfml.json") && msg.contains("windw"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn flags_override_file_and_bad_values_are_named() {
+        let cfg = repo("config/kfml.json");
+        let c = ServeConfig::from_args(&args(&[
+            "-c",
+            &cfg,
+            "--window",
+            "10",
+            "--prefix",
+            "fleet/kfml",
+        ]))
+        .unwrap();
+        assert_eq!(c.estimator.window, 10);
+        assert_eq!(c.estimator.detect.history, 10);
+        assert_eq!(c.prefix, "fleet/kfml");
+        let e = ServeConfig::from_args(&args(&["-c", &cfg, "--alpha", "2"])).unwrap_err();
+        let msg = format!("{e:#}");
+        assert!(msg.contains("--alpha"), "{msg}");
+        let e = ServeConfig::from_args(&args(&["-c", &cfg, "--prefix", "kfml/*"])).unwrap_err();
+        let msg = format!("{e:#}");
+        assert!(msg.contains("--prefix"), "{msg}");
+    }
+
+    #[test]
+    fn no_model_is_a_usage_error() {
+        let msg = format!("{:#}", ServeConfig::from_args(&args(&[])).unwrap_err());
+        assert!(msg.contains("--model"), "{msg}");
+    }
+
+    #[test]
+    fn chunks() {
+        assert!(validate_chunk("robot-1").is_ok());
+        assert!(validate_chunk("robot 1.ü").is_ok());
+        for bad in ["", "a*", "a$b", "@r", "a#", "a?b", &"x".repeat(256)] {
+            assert!(validate_chunk(bad).is_err(), "{bad}");
+        }
+    }
+}
