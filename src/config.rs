@@ -22,9 +22,10 @@
 //!   [5000];
 //! - `zenoh_config` — a Zenoh config file (JSON5) used when `--zenoh-config` is not given;
 //! - `estimator` — `window` [30], `prior` (`running`|`refilter`) [`refilter`], `lead_in`
-//!   [null = window], `inflate` [10], `detect` (`threshold`|`wald`|`lrt`) [`threshold`],
-//!   `threshold` [0.10], `alpha` [0.001], `persistence` [1], `max_iters` [100], `tol_grad`
-//!   [1e-5], `smooth` [true]. Unset keys keep [`EstimatorConfig::default`].
+//!   [null = window], `inflate` [10], `detect` (`threshold`|`wald`|`lrt`) [`lrt`],
+//!   `threshold` [0.10], `alpha` [0.001], `alpha_name` [0.01], `persistence` [1], `max_iters`
+//!   [100], `tol_grad` [1e-5], `smooth` [true], `hold` (`zoh`|`foh`) [`zoh`]. Unset keys keep
+//!   [`EstimatorConfig::default`].
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -35,6 +36,7 @@ use serde::Deserialize;
 
 use crate::cli::EstimatorArgs;
 use crate::detect::Method;
+use crate::discretize::Hold;
 use crate::estimator::{EstimatorConfig, PriorMode};
 use crate::io::{load_model, read_text};
 use crate::model::Model;
@@ -84,6 +86,8 @@ pub struct EstimatorSettings {
     pub threshold: Option<f64>,
     /// False-alarm rate of the wald and lrt tests.
     pub alpha: Option<f64>,
+    /// Second-stage rate of the lrt method's naming of parameters.
+    pub alpha_name: Option<f64>,
     /// Windows to raise or clear a fault.
     pub persistence: Option<usize>,
     /// BFGS iteration cap.
@@ -92,6 +96,8 @@ pub struct EstimatorSettings {
     pub tol_grad: Option<f64>,
     /// Whether estimates carry the smoothed window.
     pub smooth: Option<bool>,
+    /// Input hold between samples.
+    pub hold: Option<Hold>,
 }
 
 impl EstimatorSettings {
@@ -119,6 +125,9 @@ impl EstimatorSettings {
         if let Some(v) = self.alpha {
             base.detect.alpha = v;
         }
+        if let Some(v) = self.alpha_name {
+            base.detect.alpha_name = v;
+        }
         if let Some(v) = self.persistence {
             base.detect.persistence = v;
         }
@@ -130,6 +139,9 @@ impl EstimatorSettings {
         }
         if let Some(v) = self.smooth {
             base.smooth = v;
+        }
+        if let Some(v) = self.hold {
+            base.hold = v;
         }
         base
     }
@@ -392,6 +404,12 @@ impl ServeConfig {
             fail(
                 "estimator.alpha",
                 format!("{} must be in (0, 0.5)", d.alpha),
+            )?;
+        }
+        if !(d.alpha_name > 0.0 && d.alpha_name < 0.5) {
+            fail(
+                "estimator.alpha_name",
+                format!("{} must be in (0, 0.5)", d.alpha_name),
             )?;
         }
         if d.persistence == 0 {
