@@ -59,6 +59,7 @@ pub mod fit;
 pub mod io;
 pub mod likelihood;
 pub mod model;
+pub mod service;
 pub mod sim;
 pub mod smoother;
 pub mod wire;
