@@ -61,6 +61,7 @@ pub mod likelihood;
 pub mod model;
 pub mod service;
 pub mod sim;
+pub mod simpub;
 pub mod smoother;
 pub mod wire;
 pub mod zenoh_args;
