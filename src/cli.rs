@@ -30,6 +30,9 @@ pub struct EstimatorArgs {
     /// Per-window false-alarm rate of the wald and lrt tests.
     #[arg(long)]
     pub alpha: Option<f64>,
+    /// Second-stage rate at which the lrt method names parameters once the joint test fired.
+    #[arg(long)]
+    pub alpha_name: Option<f64>,
     /// Windows a test must fire (or be quiet) to raise (or clear) a fault.
     #[arg(long)]
     pub persistence: Option<usize>,
@@ -69,6 +72,9 @@ impl EstimatorArgs {
         }
         if let Some(v) = self.alpha {
             d.alpha = v;
+        }
+        if let Some(v) = self.alpha_name {
+            d.alpha_name = v;
         }
         if let Some(v) = self.persistence {
             d.persistence = v;

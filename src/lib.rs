@@ -50,6 +50,7 @@
 pub mod cli;
 pub mod config;
 pub mod data;
+pub mod demo;
 pub mod detect;
 pub mod discretize;
 pub mod estimator;

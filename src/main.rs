@@ -9,6 +9,8 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use kfml::cli::EstimatorArgs;
+use kfml::config::{ServeArgs, ServeConfig};
+use kfml::demo::DemoArgs;
 use kfml::estimator::{Estimator, EstimatorConfig};
 use kfml::io::{load_data, load_model, load_scenario};
 
@@ -38,6 +40,12 @@ enum Command {
         /// The data CSV (t, inputs, outputs as named in the model).
         data: PathBuf,
     },
+    /// Run the daemon: estimates for every stream published on <prefix>/<stream>/input and
+    /// <prefix>/<stream>/measurement (SIGINT/SIGTERM stops it cleanly).
+    Serve(ServeArgs),
+    /// Daemon and simulator over Zenoh on loopback in one process; prints the estimates, a
+    /// summary, and writes them as JSON lines.
+    Demo(DemoArgs),
     /// Simulate a scenario; writes t, inputs, outputs, true states and parameters as CSV.
     Simulate {
         /// The scenario file.
@@ -77,8 +85,47 @@ fn usage<T>(r: Result<T>) -> Result<T, Failure> {
     r.map_err(Failure::Usage)
 }
 
+/// Starts logging to stderr (RUST_LOG, default `info` for kfml, `warn` for the rest).
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,kfml=info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+}
+
+/// Runs `f` on a multi-thread tokio runtime (Zenoh needs one).
+fn block_on<F: std::future::Future<Output = Result<(), Failure>>>(f: F) -> Result<(), Failure> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the tokio runtime")?;
+    let result = runtime.block_on(f);
+    // Blocking fit workers past the drain timeout must not hold the exit.
+    runtime.shutdown_timeout(std::time::Duration::from_secs(1));
+    result
+}
+
 fn run(cli: Cli) -> Result<(), Failure> {
     match cli.command {
+        Command::Serve(args) => {
+            let config = usage(ServeConfig::from_args(&args))?;
+            init_logging();
+            block_on(async move {
+                kfml::service::run(config, kfml::service::shutdown_signal()).await?;
+                Ok(())
+            })
+        }
+        Command::Demo(args) => {
+            init_logging();
+            block_on(async move {
+                let opts = usage(args.options())?;
+                kfml::demo::run(opts).await?;
+                Ok(())
+            })
+        }
         Command::Fit {
             model,
             stream,
