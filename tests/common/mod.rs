@@ -1,0 +1,293 @@
+//! Helpers shared by the daemon's integration tests: loopback Zenoh sessions on free ports
+//! (multicast scouting off), the daemon and sim-publisher as child processes, status queries,
+//! and the in-process reference run an estimate stream is compared with.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use kfml::config::ConfigFile;
+use kfml::data::DataSet;
+use kfml::estimator::{Estimator, EstimatorConfig};
+use kfml::model::Model;
+use kfml::service::stream::StreamStatus;
+use kfml::wire::Estimate;
+use kfml::zenoh_args::{free_local_port, ZenohArgs};
+use serde_json::Value;
+
+/// A path in the repository.
+pub fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+/// A free port on 127.0.0.1.
+pub fn free_port() -> u16 {
+    free_local_port().expect("a free port")
+}
+
+/// The `kfml` binary under test.
+pub fn kfml_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_kfml"))
+}
+
+/// The `sim-publisher` binary, built next to `kfml` (another crate of the workspace, so cargo
+/// does not build it for this test).
+pub fn sim_publisher_bin() -> PathBuf {
+    let p = kfml_bin().with_file_name(format!("sim-publisher{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        p.exists(),
+        "{} not found: build it first with `cargo build --release --workspace --bins` \
+         (the same profile as the tests)",
+        p.display()
+    );
+    p
+}
+
+/// The daemon's estimator settings from `config/kfml.json` (what `kfml serve -c` uses).
+pub fn shipped_estimator_config() -> EstimatorConfig {
+    ConfigFile::load(&repo("config/kfml.json"))
+        .expect("config/kfml.json")
+        .estimator
+        .apply(EstimatorConfig::default())
+}
+
+/// A `kfml serve` child process; killed on drop if still running.
+pub struct DaemonProc {
+    /// The child.
+    pub child: Child,
+    /// Its listen port.
+    pub port: u16,
+    /// Its stderr so far (logs).
+    pub stderr: Arc<Mutex<String>>,
+}
+
+impl DaemonProc {
+    /// Starts `kfml serve -c config/kfml.json -l tcp/127.0.0.1:<port>` plus `extra`.
+    pub fn spawn(extra: &[&str]) -> DaemonProc {
+        let port = free_port();
+        let mut child = Command::new(kfml_bin())
+            .arg("serve")
+            .arg("-c")
+            .arg(repo("config/kfml.json"))
+            .args(["-l", &format!("tcp/127.0.0.1:{port}")])
+            .arg("--no-multicast-scouting")
+            .args(extra)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn kfml serve");
+        let stderr = Arc::new(Mutex::new(String::new()));
+        let pipe = child.stderr.take().expect("stderr piped");
+        let sink = stderr.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(pipe).lines().map_while(Result::ok) {
+                let mut s = sink.lock().unwrap();
+                s.push_str(&line);
+                s.push('\n');
+            }
+        });
+        DaemonProc {
+            child,
+            port,
+            stderr,
+        }
+    }
+
+    /// Sends SIGTERM.
+    pub fn sigterm(&self) {
+        let ok = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status()
+            .expect("run kill")
+            .success();
+        assert!(ok, "kill -TERM failed");
+    }
+
+    /// Waits for the exit, at most `limit`; None if it is still running.
+    pub fn wait_exit(&mut self, limit: Duration) -> Option<ExitStatus> {
+        let start = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().expect("try_wait") {
+                return Some(s);
+            }
+            if start.elapsed() >= limit {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// The logs so far.
+    pub fn logs(&self) -> String {
+        self.stderr.lock().unwrap().clone()
+    }
+}
+
+impl Drop for DaemonProc {
+    fn drop(&mut self) {
+        if self.child.try_wait().ok().flatten().is_none() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// A peer session connecting to 127.0.0.1:`port`, listening nowhere, no multicast.
+pub async fn connect(port: u16) -> zenoh::Session {
+    let config = ZenohArgs::loopback(None, Some(port)).to_config().unwrap();
+    zenoh::open(config).await.expect("open a Zenoh session")
+}
+
+/// The replies to a status get on `key` (Ok payloads and Err payloads as text).
+pub async fn get(session: &zenoh::Session, key: &str) -> Vec<Result<String, String>> {
+    let replies = session
+        .get(key)
+        .timeout(Duration::from_secs(2))
+        .await
+        .expect("get");
+    let mut out = vec![];
+    while let Ok(reply) = replies.recv_async().await {
+        out.push(match reply.result() {
+            Ok(s) => Ok(s.payload().try_to_string().unwrap().into_owned()),
+            Err(e) => Err(e.payload().try_to_string().unwrap().into_owned()),
+        });
+    }
+    out
+}
+
+/// Waits until the daemon answers status queries (it replies an error for an unknown stream).
+/// Also a barrier: declarations made on `session` before this call have reached the daemon.
+pub async fn wait_ready(session: &zenoh::Session, timeout: Duration) {
+    let start = Instant::now();
+    while start.elapsed() < timeout {
+        if !get(session, "kfml/no-such-stream/status").await.is_empty() {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("the daemon did not answer status queries within {timeout:?}");
+}
+
+/// The status of `stream`.
+pub async fn status(session: &zenoh::Session, stream: &str) -> StreamStatus {
+    let replies = get(session, &format!("kfml/{stream}/status")).await;
+    assert_eq!(replies.len(), 1, "one status reply expected: {replies:?}");
+    let text = replies[0].as_ref().expect("status ok");
+    serde_json::from_str(text).expect("status JSON")
+}
+
+/// Collects every estimate published on `key` (kept alive by the returned subscriber).
+pub async fn collect(
+    session: &zenoh::Session,
+    key: &str,
+) -> (zenoh::pubsub::Subscriber<()>, Arc<Mutex<Vec<Estimate>>>) {
+    let got = Arc::new(Mutex::new(Vec::new()));
+    let sink = got.clone();
+    let sub = session
+        .declare_subscriber(key)
+        .callback(move |s| {
+            let e: Estimate = serde_json::from_slice(&s.payload().to_bytes()).expect("estimate");
+            sink.lock().unwrap().push(e);
+        })
+        .await
+        .expect("subscribe");
+    (sub, got)
+}
+
+/// Waits until `got` holds `n` items (panics after `timeout`).
+pub async fn wait_count<T>(got: &Mutex<Vec<T>>, n: usize, timeout: Duration) {
+    let start = Instant::now();
+    while got.lock().unwrap().len() < n {
+        assert!(
+            start.elapsed() < timeout,
+            "only {} of {n} after {timeout:?}",
+            got.lock().unwrap().len()
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+/// Asserts seq 0, 1, …, n−1 in order, none missing or doubled.
+pub fn assert_contiguous(estimates: &[Estimate], n: usize) {
+    let seqs: Vec<u64> = estimates.iter().map(|e| e.seq).collect();
+    let expected: Vec<u64> = (0..n as u64).collect();
+    assert_eq!(seqs, expected, "estimate seq not 0..{n} in order");
+}
+
+/// The in-process run of `data` through an `Estimator`, fitting where the daemon fitted
+/// (`fit = !skipped`), for comparison with what the daemon published.
+pub fn reference(
+    stream: &str,
+    model: Arc<Model>,
+    cfg: EstimatorConfig,
+    data: &DataSet,
+    published: &[Estimate],
+) -> Vec<Estimate> {
+    let (m, r) = (model.m(), model.r());
+    let mut est = Estimator::new(stream, model, cfg);
+    (0..data.len())
+        .map(|k| {
+            let skipped = published
+                .get(k)
+                .and_then(|e| e.fit.as_ref())
+                .is_some_and(|f| f.skipped);
+            est.step(
+                data.t[k],
+                &data.u[k * m..(k + 1) * m],
+                &data.y[k * r..(k + 1) * r],
+                !skipped,
+            )
+            .unwrap()
+        })
+        .collect()
+}
+
+/// JSON of an estimate without what legitimately differs between runs (fit wall time).
+fn comparable(e: &Estimate) -> Value {
+    let mut v = serde_json::to_value(e).unwrap();
+    if let Some(fit) = v.get_mut("fit").and_then(Value::as_object_mut) {
+        fit.remove("micros");
+    }
+    v
+}
+
+fn close(a: &Value, b: &Value, tol: f64, path: &str) -> Result<(), String> {
+    match (a, b) {
+        (Value::Number(x), Value::Number(y)) => {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            if (x - y).abs() <= tol * x.abs().max(y.abs()).max(1.0) {
+                Ok(())
+            } else {
+                Err(format!("{path}: {x} vs {y}"))
+            }
+        }
+        (Value::Array(x), Value::Array(y)) if x.len() == y.len() => x
+            .iter()
+            .zip(y)
+            .enumerate()
+            .try_for_each(|(i, (x, y))| close(x, y, tol, &format!("{path}[{i}]"))),
+        (Value::Object(x), Value::Object(y)) if x.len() == y.len() => {
+            x.iter().try_for_each(|(k, xv)| {
+                let yv = y.get(k).ok_or_else(|| format!("{path}.{k}: missing"))?;
+                close(xv, yv, tol, &format!("{path}.{k}"))
+            })
+        }
+        _ if a == b => Ok(()),
+        _ => Err(format!("{path}: {a} vs {b}")),
+    }
+}
+
+/// Asserts that two estimate streams agree to `tol` (relative, 1 for small numbers) in every
+/// field but the fit's wall time.
+pub fn assert_same_estimates(got: &[Estimate], want: &[Estimate], tol: f64) {
+    assert_eq!(got.len(), want.len(), "number of estimates");
+    for (g, w) in got.iter().zip(want) {
+        if let Err(e) = close(&comparable(g), &comparable(w), tol, "") {
+            panic!("estimate seq {} (t = {}) differs: {e}", w.seq, w.t);
+        }
+    }
+}
