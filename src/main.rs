@@ -46,6 +46,9 @@ enum Command {
     /// Daemon and simulator over Zenoh on loopback in one process; prints the estimates, a
     /// summary, and writes them as JSON lines.
     Demo(DemoArgs),
+    /// Monte-Carlo evaluation over K seeded runs of a scenario: accuracy against the
+    /// Cramér–Rao bound and detection per method, side by side.
+    Eval(kfml::eval::EvalArgs),
     /// Simulate a scenario; writes t, inputs, outputs, true states and parameters as CSV.
     Simulate {
         /// The scenario file.
@@ -126,6 +129,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 Ok(())
             })
         }
+        Command::Eval(args) => Ok(kfml::eval::run_cli(&args)?),
         Command::Fit {
             model,
             stream,
