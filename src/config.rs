@@ -351,6 +351,7 @@ impl ServeConfig {
                 "estimator.inflate" => e.inflate.is_some(),
                 "estimator.threshold" => e.threshold.is_some(),
                 "estimator.alpha" => e.alpha.is_some(),
+                "estimator.alpha_name" => e.alpha_name.is_some(),
                 "estimator.persistence" => e.persistence.is_some(),
                 "estimator.max_iters" => e.max_iters.is_some(),
                 _ => false,

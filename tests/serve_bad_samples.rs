@@ -152,3 +152,58 @@ async fn bad_samples_are_counted_and_change_nothing() {
         started.elapsed().as_secs_f64()
     );
 }
+
+/// Measurements whose input never comes are processed after `input_wait` with the last input
+/// held (zero before any input) and say so; a measurement carrying `"u"` needs no input; the
+/// stream limit refuses and counts further streams.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn held_inputs_and_refused_streams() {
+    let (_, model) = load_scenario(&repo("config/scenarios/case-a.json")).unwrap();
+    let port = free_port();
+    let mut config = ServeConfig::new(
+        model.clone(),
+        ZenohArgs::loopback(Some(port), None).to_config().unwrap(),
+    );
+    config.input_wait = Duration::from_millis(20);
+    config.max_streams = 1;
+    let daemon = Daemon::start(config).await.unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let handle = tokio::spawn(daemon.run(async {
+        let _ = stopped.await;
+    }));
+    let session = connect(port).await;
+    let (_sub, got) = collect(&session, "kfml/r1/estimate").await;
+    let input = publisher(&session, "kfml/r1/input").await;
+    let meas = publisher(&session, "kfml/r1/measurement").await;
+    let other = publisher(&session, "kfml/r2/measurement").await;
+    wait_ready(&session, Duration::from_secs(10)).await;
+
+    // t = 0, 0.1: no input yet (zero, held); t = 0.2: u in the measurement; t = 0.3: an input
+    // at 0.25 arrived but none at 0.3 (held 0.25's value after the wait); t = 0.4: in time.
+    put(&meas, r#"{"t": 0.0, "y": [0.01, 0.0]}"#.into()).await;
+    put(&meas, r#"{"t": 0.1, "y": [0.01, 0.0]}"#.into()).await;
+    put(&meas, r#"{"t": 0.2, "y": [0.01, 0.0], "u": [0.3]}"#.into()).await;
+    put(&input, r#"{"t": 0.25, "u": [0.5]}"#.into()).await;
+    put(&meas, r#"{"t": 0.3, "y": [0.01, 0.0]}"#.into()).await;
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    put(&input, r#"{"t": 0.4, "u": [0.7]}"#.into()).await;
+    put(&meas, r#"{"t": 0.4, "y": [0.01, 0.0]}"#.into()).await;
+    put(&other, r#"{"t": 0.0, "y": [0.01, 0.0]}"#.into()).await;
+    put(&other, r#"{"t": 0.1, "y": [0.01, 0.0]}"#.into()).await;
+    wait_count(&got, 5, Duration::from_secs(10)).await;
+    let est = got.lock().unwrap().clone();
+    assert_contiguous(&est, 5);
+    let held: Vec<bool> = est.iter().map(|e| e.input_held).collect();
+    assert_eq!(held, [true, true, false, true, false]);
+
+    let st = status(&session, "r1").await;
+    assert_eq!(st.counts.input_held, 3);
+    assert_eq!(st.counts.inputs, 2);
+    assert_eq!(st.daemon.refused_streams, 1);
+    assert_eq!(st.daemon.refused_samples, 2);
+    assert!(get(&session, "kfml/r2/status").await[0].is_err());
+
+    session.close().await.unwrap();
+    let _ = stop.send(());
+    handle.await.unwrap().unwrap();
+}
