@@ -268,12 +268,25 @@ impl Daemon {
         }
 
         info!("shutting down: no more samples; finishing the fits in flight");
-        for sub in subscribers {
-            if let Err(e) = sub.undeclare().await {
-                warn!("undeclaring a subscriber: {e}");
+        // Undeclare while still draining the channel: a receive callback blocked on a full
+        // channel must be able to finish. Samples received until then are still handled.
+        let undeclare = tokio::spawn(async move {
+            for sub in subscribers {
+                if let Err(e) = sub.undeclare().await {
+                    warn!("undeclaring a subscriber: {e}");
+                }
+            }
+        });
+        tokio::pin!(undeclare);
+        loop {
+            tokio::select! {
+                _ = &mut undeclare => break,
+                ev = intake.recv_async() => match ev {
+                    Ok((kind, sample)) => rx.handle(kind, &sample, Instant::now()),
+                    Err(_) => break,
+                },
             }
         }
-        // Samples received before the subscribers went away are still handled.
         let now = Instant::now();
         while let Ok((kind, sample)) = intake.try_recv() {
             rx.handle(kind, &sample, now);
