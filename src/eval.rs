@@ -18,6 +18,9 @@ use crate::estimator::{Estimator, EstimatorConfig};
 use crate::model::Model;
 use crate::sim::{simulate, Scenario, SimError};
 
+/// The windows of one run and its number of failed fits.
+type RunResult = (Vec<WindowRecord>, u64);
+
 /// One window of one run.
 #[derive(Debug, Clone)]
 struct WindowRecord {
@@ -125,7 +128,7 @@ fn run_one(
     scenario: &Scenario,
     cfg: &EstimatorConfig,
     seed: u64,
-) -> Result<(Vec<WindowRecord>, u64), SimError> {
+) -> Result<RunResult, SimError> {
     let data = simulate(model, scenario, seed)?;
     let mut est = Estimator::new("eval", model.clone(), cfg.clone());
     let (m, r, np) = (model.m(), model.r(), model.n_params());
@@ -197,8 +200,7 @@ pub fn evaluate(
     cfg: &EvalConfig,
     progress: &(dyn Fn() + Sync),
 ) -> Result<EvalReport, SimError> {
-    let runs: Mutex<Vec<Option<(Vec<WindowRecord>, u64)>>> =
-        Mutex::new(vec![None; cfg.seeds.len()]);
+    let runs: Mutex<Vec<Option<RunResult>>> = Mutex::new(vec![None; cfg.seeds.len()]);
     let next = AtomicUsize::new(0);
     let error: Mutex<Option<SimError>> = Mutex::new(None);
     std::thread::scope(|s| {
@@ -219,7 +221,7 @@ pub fn evaluate(
     if let Some(e) = error.into_inner().expect("no poisoned lock") {
         return Err(e);
     }
-    let runs: Vec<(Vec<WindowRecord>, u64)> = runs
+    let runs: Vec<RunResult> = runs
         .into_inner()
         .expect("no poisoned lock")
         .into_iter()

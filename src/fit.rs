@@ -70,6 +70,9 @@ pub struct FitResult {
     pub error: Option<String>,
 }
 
+/// One exact evaluation: (z, NLL, ∇_z NLL).
+type Evaluation = (Vec<f64>, f64, Vec<f64>);
+
 /// The fit problem handed to argmin: NLL over z. All references, so the line search can work
 /// on a copy and the solver keeps the original if it fails.
 #[derive(Clone, Copy)]
@@ -85,11 +88,11 @@ struct Problem<'a> {
     exact: bool,
     /// The last (z, NLL, ∇_z NLL) of an exact evaluation: the line search asks for the cost and
     /// then the gradient at the same point, which one sensitivity pass gives together.
-    last: &'a RefCell<Option<(Vec<f64>, f64, Vec<f64>)>>,
+    last: &'a RefCell<Option<Evaluation>>,
 }
 
 impl Problem<'_> {
-    fn to_p(&self, z: &[f64]) -> Vec<f64> {
+    fn params_of(&self, z: &[f64]) -> Vec<f64> {
         z.iter()
             .zip(self.domains)
             .map(|(&z, d)| d.from_unconstrained(z))
@@ -98,7 +101,7 @@ impl Problem<'_> {
 
     fn nll_z(&self, z: &[f64]) -> Result<f64, ArgminError> {
         self.evaluations.set(self.evaluations.get() + 1);
-        let p = self.to_p(z);
+        let p = self.params_of(z);
         self.lik
             .borrow_mut()
             .nll(self.model, &p, self.prior, self.span, None)
@@ -128,7 +131,7 @@ impl Problem<'_> {
             }
         }
         self.evaluations.set(self.evaluations.get() + 1);
-        let p = self.to_p(z);
+        let p = self.params_of(z);
         let mut g = vec![0.0; z.len()];
         let f = self
             .lik
@@ -531,7 +534,7 @@ pub fn fit_window(
             format!("non-finite NLL at the optimum ({reason:?})"),
         );
     }
-    let p = problem.to_p(&z_hat);
+    let p = problem.params_of(&z_hat);
     let (std, inv_h) = match (problem.hessian_z(&z_hat, nll), problem.grad_z(&z_hat)) {
         (Ok(hz), Ok(gz)) => uncertainty(&domains, &z_hat, &hz, &gz),
         _ => (vec![None; k], None),
@@ -582,7 +585,7 @@ mod tests {
         );
         assert!(fit.converged, "{fit:?}");
         // The peer's row M = 29 (results/case_a_seed1.csv).
-        let peer = [1.0119944030106494, 0.99454049173530823];
+        let peer = [1.0119944030106494, 0.994_540_491_735_308_2];
         assert!((fit.p[0] / peer[0] - 1.0).abs() < 1e-5, "{:?}", fit.p);
         assert!((fit.p[1] / peer[1] - 1.0).abs() < 1e-4, "{:?}", fit.p);
         let std = fit.std.iter().map(|s| s.unwrap()).collect::<Vec<_>>();

@@ -47,6 +47,10 @@
 //! step is unstable at dt = 0.1 for the robot's ≈ 45 rad/s mode), the NLL constant is (r/2) ln 2π,
 //! the corrected A(4,3) entry of the robot joint, and a second window prior (`refilter`, the
 //! default) that does not lag behind parameter changes like the paper's (`running`).
+// Numerical code: `!(a < b)` is deliberate where NaN must count as "not less" (a failed
+// evaluation), and index loops over matrix dimensions read like the equations they implement.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
+
 pub mod cli;
 pub mod config;
 pub mod data;

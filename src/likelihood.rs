@@ -499,7 +499,10 @@ mod tests {
             (tail - direct).abs() < 1e-12 * direct.abs(),
             "{tail} vs {direct}"
         );
-        assert!(all < tail || all > tail);
+        assert!(
+            (all - tail).abs() > 1.0,
+            "the lead-in's terms are left out: {all} vs {tail}"
+        );
         assert_eq!(trace.filtered.len(), 20);
     }
 }
