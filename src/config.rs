@@ -4,28 +4,30 @@
 //! with `deny_unknown_fields`, so a misspelt key is an error that names the file and the key.
 //! Paths in the file (`model`, `zenoh_config`) are relative to the file's directory.
 //!
-//! Keys (all optional; defaults in brackets):
-//! - `model` — the model file every stream uses [none: `--model` is then required];
-//! - `prefix` — the key prefix of every topic [`kfml`];
+//! Keys (all optional; defaults in parentheses):
+//! - `model` — the model file every stream uses (no default: `--model` is then required);
+//! - `prefix` — the key prefix of every topic (default `kfml`);
 //! - `max_streams` — streams the daemon keeps state for; samples of further streams are refused
-//!   and counted [1024];
+//!   and counted (default 1024);
 //! - `input_wait_ms` — how long a measurement waits (wall clock, from its arrival) for the
-//!   input it needs before the last input is held [100];
+//!   input it needs before the last input is held (default 100);
 //! - `input_pairing` — which input a measurement at t_k waits for: `current` (one with
 //!   timestamp ≥ t_k, exact for the estimator's zero-order hold) or `previous` (≥ t_{k−1}, the
-//!   literal rule of SPEC §4) [`current`];
-//! - `max_payload_bytes` — larger samples are rejected before parsing [65536];
+//!   literal rule of SPEC §4) (default `current`);
+//! - `max_payload_bytes` — larger samples are rejected before parsing (default 65536);
 //! - `max_queue` — accepted measurements waiting per stream beyond which new ones are refused
-//!   as `queue_full` [100000];
-//! - `workers` — fit workers, 0 = one per core [0];
+//!   as `queue_full` (default 100000);
+//! - `workers` — fit workers, 0 = one per core (default 0);
 //! - `drain_timeout_ms` — at shutdown, how long in-flight fits may take to finish and publish
-//!   [5000];
+//!   (default 5000);
 //! - `zenoh_config` — a Zenoh config file (JSON5) used when `--zenoh-config` is not given;
-//! - `estimator` — `window` [30], `prior` (`running`|`refilter`) [`refilter`], `lead_in`
-//!   [null = window], `inflate` [10], `detect` (`threshold`|`wald`|`lrt`) [`lrt`],
-//!   `threshold` [0.10], `alpha` [0.001], `alpha_name` [0.01], `persistence` [1], `max_iters`
-//!   [100], `tol_grad` [1e-5], `smooth` [true], `hold` (`zoh`|`foh`) [`zoh`]. Unset keys keep
-//!   [`EstimatorConfig::default`].
+//! - `estimator` — the estimator settings (unset keys keep [`EstimatorConfig::default`]):
+//!   - `window` (default 30), `prior` (`running` | `refilter`, default `refilter`),
+//!     `lead_in` (default null, i.e. the window), `inflate` (default 10);
+//!   - `detect` (`threshold` | `wald` | `lrt`, default `lrt`), `threshold` (default 0.10),
+//!     `alpha` (default 0.001), `alpha_name` (default 0.01), `persistence` (default 1);
+//!   - `max_iters` (default 100), `tol_grad` (default 1e-5), `smooth` (default true),
+//!     `hold` (`zoh` | `foh`, default `zoh`).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
