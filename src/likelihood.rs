@@ -463,6 +463,46 @@ mod tests {
     }
 
     #[test]
+    fn fisher_information_matches_the_closed_form() {
+        // y_k = d·u + v_k, v_k ~ N(0, r), no dynamics or process noise: the N innovations are
+        // i.i.d. N(0, r) at the truth, so I = diag(N u²/r, N/(2r²)).
+        let text = r#"{"name": "gain", "states": ["x"], "inputs": ["u"], "outputs": ["y"],
+            "parameters": {"d": {"nominal": 2, "initial": 1}, "r": {"nominal": 0.5, "initial": 1, "positive": true}},
+            "A": [[0]], "B": [[0]], "G": [[0]], "C": [[0]], "D": [["d"]], "R": [["r"]],
+            "x0": [0], "P0": [[0]]}"#;
+        let model = Model::from_json(text, "gain.json").unwrap();
+        let n = 25;
+        let t: Vec<f64> = (0..n).map(|k| k as f64 * 0.1).collect();
+        let u = vec![1.5; n];
+        let y: Vec<f64> = (0..n).map(|k| 3.0 + 0.1 * (k as f64).sin()).collect();
+        let mut lik = WindowLikelihood::new(&model);
+        let prior = WindowPrior {
+            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
+            predict_from: None,
+        };
+        let span = Span {
+            t: &t,
+            u: &u,
+            y: &y,
+            nll_from: 5,
+        };
+        let mut info = DMatrix::zeros(2, 2);
+        let mut g = [0.0; 2];
+        lik.nll_grad(&model, &[2.0, 0.5], &prior, span, &mut g, Some(&mut info))
+            .unwrap();
+        let used = (n - 5) as f64;
+        assert!(
+            (info[(0, 0)] - used * 1.5 * 1.5 / 0.5).abs() < 1e-9,
+            "{info}"
+        );
+        assert!((info[(1, 1)] - used / (2.0 * 0.25)).abs() < 1e-9, "{info}");
+        assert!(
+            info[(0, 1)].abs() < 1e-12 && info[(1, 0)].abs() < 1e-12,
+            "{info}"
+        );
+    }
+
+    #[test]
     fn lead_in_samples_do_not_enter_the_nll() {
         let model = Model::from_json(crate::testdata::ROBOT, "robot-joint.json").unwrap();
         let data = case_data("a");
