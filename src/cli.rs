@@ -2,9 +2,9 @@
 
 use clap::Args;
 
-use crate::detect::{DetectConfig, Method};
+use crate::config::EstimatorSettings;
+use crate::detect::Method;
 use crate::estimator::{EstimatorConfig, PriorMode};
-use crate::fit::FitOptions;
 
 /// Flags that set up a stream's estimator (`kfml fit`, `kfml serve`, `kfml eval`).
 #[derive(Debug, Clone, Default, Args)]
@@ -48,47 +48,27 @@ pub struct EstimatorArgs {
 }
 
 impl EstimatorArgs {
+    /// The flags as config-file settings (unset flags stay unset).
+    pub fn settings(&self) -> EstimatorSettings {
+        EstimatorSettings {
+            window: self.window,
+            prior: self.prior,
+            lead_in: self.lead_in,
+            inflate: self.inflate,
+            detect: self.detect,
+            threshold: self.threshold,
+            alpha: self.alpha,
+            alpha_name: self.alpha_name,
+            persistence: self.persistence,
+            max_iters: self.max_iters,
+            tol_grad: None,
+            smooth: self.no_smooth.then_some(false),
+            hold: self.hold,
+        }
+    }
+
     /// The flags applied over `base` (flags win; unset flags keep `base`).
-    pub fn apply(&self, mut base: EstimatorConfig) -> EstimatorConfig {
-        if let Some(n) = self.window {
-            base.window = n;
-            base.detect.history = n;
-        }
-        if let Some(p) = self.prior {
-            base.prior = p;
-        }
-        if self.lead_in.is_some() {
-            base.lead_in = self.lead_in;
-        }
-        if let Some(v) = self.inflate {
-            base.inflate = v;
-        }
-        let d: &mut DetectConfig = &mut base.detect;
-        if let Some(m) = self.detect {
-            d.method = m;
-        }
-        if let Some(v) = self.threshold {
-            d.threshold = v;
-        }
-        if let Some(v) = self.alpha {
-            d.alpha = v;
-        }
-        if let Some(v) = self.alpha_name {
-            d.alpha_name = v;
-        }
-        if let Some(v) = self.persistence {
-            d.persistence = v;
-        }
-        let f: &mut FitOptions = &mut base.fit;
-        if let Some(v) = self.max_iters {
-            f.max_iters = v;
-        }
-        if self.no_smooth {
-            base.smooth = false;
-        }
-        if let Some(h) = self.hold {
-            base.hold = h;
-        }
-        base
+    pub fn apply(&self, base: EstimatorConfig) -> EstimatorConfig {
+        self.settings().apply(base)
     }
 }
