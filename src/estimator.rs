@@ -139,6 +139,52 @@ pub enum SampleError {
     },
 }
 
+/// Checks a sample for a model with m inputs and r outputs: u (when given) has m entries and y
+/// (when given) r, every value
+/// is finite, and t is after `last_t` by at least the discretiser's resolution. The estimator
+/// and the daemon's intake share this rule.
+pub fn check_sample(
+    m: usize,
+    r: usize,
+    last_t: Option<f64>,
+    t: f64,
+    u: Option<&[f64]>,
+    y: Option<&[f64]>,
+) -> Result<(), SampleError> {
+    if let Some(u) = u {
+        if u.len() != m {
+            return Err(SampleError::InputDimension {
+                found: u.len(),
+                expected: m,
+            });
+        }
+    }
+    if let Some(y) = y {
+        if y.len() != r {
+            return Err(SampleError::OutputDimension {
+                found: y.len(),
+                expected: r,
+            });
+        }
+    }
+    if !t.is_finite() {
+        return Err(SampleError::NonFinite("t"));
+    }
+    if u.is_some_and(|u| !u.iter().all(|v| v.is_finite())) {
+        return Err(SampleError::NonFinite("u"));
+    }
+    if y.is_some_and(|y| !y.iter().all(|v| v.is_finite())) {
+        return Err(SampleError::NonFinite("y"));
+    }
+    if let Some(last) = last_t {
+        // Intervals below the discretiser's resolution are the same instant.
+        if dt_key(t - last) <= 0 {
+            return Err(SampleError::TimeOrder { t, last });
+        }
+    }
+    Ok(())
+}
+
 /// One accepted sample in the ring buffer, with the running filter's estimate at it.
 #[derive(Debug, Clone)]
 struct Slot {
@@ -249,34 +295,14 @@ impl Estimator {
 
     /// Checks a sample without changing anything: dimensions, finiteness, time order.
     pub fn check(&self, t: f64, u: &[f64], y: &[f64]) -> Result<(), SampleError> {
-        if u.len() != self.model.m() {
-            return Err(SampleError::InputDimension {
-                found: u.len(),
-                expected: self.model.m(),
-            });
-        }
-        if y.len() != self.model.r() {
-            return Err(SampleError::OutputDimension {
-                found: y.len(),
-                expected: self.model.r(),
-            });
-        }
-        if !t.is_finite() {
-            return Err(SampleError::NonFinite("t"));
-        }
-        if !u.iter().all(|v| v.is_finite()) {
-            return Err(SampleError::NonFinite("u"));
-        }
-        if !y.iter().all(|v| v.is_finite()) {
-            return Err(SampleError::NonFinite("y"));
-        }
-        if let Some(last) = self.last_t() {
-            // Intervals below the discretiser's resolution are the same instant.
-            if dt_key(t - last) <= 0 {
-                return Err(SampleError::TimeOrder { t, last });
-            }
-        }
-        Ok(())
+        check_sample(
+            self.model.m(),
+            self.model.r(),
+            self.last_t(),
+            t,
+            Some(u),
+            Some(y),
+        )
     }
 
     /// Takes one measurement y at t with the input u in force at t (held until the next

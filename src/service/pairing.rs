@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 
 use crate::config::InputPairing;
 use crate::discretize::dt_key;
+use crate::estimator::{check_sample, SampleError};
 use crate::wire::{InputSample, MeasurementSample};
 
 use super::intake::{Reason, Rejection};
@@ -68,14 +69,16 @@ fn at_or_after(a: f64, b: f64) -> bool {
     dt_key(b - a) <= 0
 }
 
-fn check_finite(what: &str, v: &[f64]) -> Result<(), Rejection> {
-    match v.iter().position(|x| !x.is_finite()) {
-        Some(i) => Err(Rejection::new(
-            Reason::NonFinite,
-            format!("{what}[{i}] = {}", v[i]),
-        )),
-        None => Ok(()),
-    }
+/// The counted reason of an estimator-side sample error.
+fn rejection(e: SampleError) -> Rejection {
+    let reason = match e {
+        SampleError::InputDimension { .. } | SampleError::OutputDimension { .. } => {
+            Reason::WrongDimension
+        }
+        SampleError::NonFinite(_) => Reason::NonFinite,
+        SampleError::TimeOrder { .. } => Reason::TimeOrder,
+    };
+    Rejection::new(reason, e.to_string())
 }
 
 impl Pairing {
@@ -106,34 +109,10 @@ impl Pairing {
         self.inputs.back().map(|(t, _)| *t)
     }
 
-    fn check_u(&self, what: &str, u: &[f64]) -> Result<(), Rejection> {
-        if u.len() != self.m {
-            return Err(Rejection::new(
-                Reason::WrongDimension,
-                format!(
-                    "{what} has {} entries, the model has {} inputs",
-                    u.len(),
-                    self.m
-                ),
-            ));
-        }
-        check_finite(what, u)
-    }
-
     /// Records an input if it is valid (right length, finite, after the last input).
     pub fn accept_input(&mut self, s: InputSample) -> Result<(), Rejection> {
-        self.check_u("u", &s.u)?;
-        if !s.t.is_finite() {
-            return Err(Rejection::new(Reason::NonFinite, format!("t = {}", s.t)));
-        }
-        if let Some(last) = self.last_input_t() {
-            if dt_key(s.t - last) <= 0 {
-                return Err(Rejection::new(
-                    Reason::TimeOrder,
-                    format!("input t = {} is not after the last input t = {last}", s.t),
-                ));
-            }
-        }
+        check_sample(self.m, self.r, self.last_input_t(), s.t, Some(&s.u), None)
+            .map_err(rejection)?;
         self.inputs.push_back((s.t, s.u));
         Ok(())
     }
@@ -145,34 +124,15 @@ impl Pairing {
         s: MeasurementSample,
         now: Instant,
     ) -> Result<(), Rejection> {
-        if s.y.len() != self.r {
-            return Err(Rejection::new(
-                Reason::WrongDimension,
-                format!(
-                    "y has {} entries, the model has {} outputs",
-                    s.y.len(),
-                    self.r
-                ),
-            ));
-        }
-        if let Some(u) = &s.u {
-            self.check_u("u", u)?;
-        }
-        if !s.t.is_finite() {
-            return Err(Rejection::new(Reason::NonFinite, format!("t = {}", s.t)));
-        }
-        check_finite("y", &s.y)?;
-        if let Some(last) = self.last_measurement_t {
-            if dt_key(s.t - last) <= 0 {
-                return Err(Rejection::new(
-                    Reason::TimeOrder,
-                    format!(
-                        "measurement t = {} is not after the last accepted t = {last}",
-                        s.t
-                    ),
-                ));
-            }
-        }
+        check_sample(
+            self.m,
+            self.r,
+            self.last_measurement_t,
+            s.t,
+            s.u.as_deref(),
+            Some(&s.y),
+        )
+        .map_err(rejection)?;
         // A measurement's own u is also the input at its t (when it is the newest input).
         if let Some(u) = &s.u {
             if self
