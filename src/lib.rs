@@ -26,8 +26,11 @@
 //! - [`sim`]: the simulator of the model class and scenario files;
 //! - [`data`], [`wire`]: CSV data and the JSON payloads of the wire contract.
 //!
-//! The shell around it: [`io`] (loading files), [`cli`] (shared flags), the `kfml` binary, and
-//! the Zenoh daemon.
+//! The shell around it: [`io`] (loading files), [`cli`] and [`config`] (flags and the daemon's
+//! config file), [`zenoh_args`] (the Zenoh flags → one `zenoh::Config`), [`service`] (the
+//! daemon: intake, input pairing, fit workers, publishing, status), [`simpub`] (publishing
+//! simulated streams, shared by `sim-publisher` and the demo), [`demo`], [`eval`] and the `kfml`
+//! binary.
 //!
 //! ## The paper's equations and where they are implemented
 //!
