@@ -492,7 +492,7 @@ pub struct EvalArgs {
     /// Worker threads (default: the machine's cores).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Where to write the report as JSON (default out/eval-<scenario>.json).
+    /// Where to write the report as JSON (default `out/eval-<scenario>.json`).
     #[arg(long)]
     pub json: Option<std::path::PathBuf>,
     #[command(flatten)]
