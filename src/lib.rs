@@ -65,6 +65,7 @@ pub mod eval;
 pub mod filter;
 pub mod fit;
 pub mod io;
+pub mod kernel;
 pub mod likelihood;
 pub mod model;
 pub mod service;

@@ -74,6 +74,8 @@ pub struct WindowLikelihood {
     dp: Vec<DMatrix<f64>>,
     /// How the input moves between samples.
     hold: Hold,
+    /// Use the heap-matrix path even where a stack-sized kernel exists (tests, benchmarks).
+    heap_only: bool,
 }
 
 impl WindowLikelihood {
@@ -89,7 +91,15 @@ impl WindowLikelihood {
             dx: vec![],
             dp: vec![],
             hold: Hold::Zoh,
+            heap_only: false,
         }
+    }
+
+    /// The same evaluator, always on the heap-matrix path (to test and time the static kernel
+    /// against it).
+    pub fn heap_only(mut self) -> Self {
+        self.heap_only = true;
+        self
     }
 
     /// The same evaluator with input hold `hold`.
@@ -136,6 +146,34 @@ impl WindowLikelihood {
         }
         self.steps.clear();
         self.dsteps.clear();
+        if !self.heap_only {
+            // Discretise every distinct interval of the span once, then run the stack kernel.
+            if let Some((t, _)) = &prior.predict_from {
+                if let Some(&t0) = span.t.first() {
+                    self.discrete_with_derivatives(dt_key(t0 - t), k);
+                }
+            }
+            for w in span.t.windows(2) {
+                self.discrete_with_derivatives(dt_key(w[1] - w[0]), k);
+            }
+            let keyed = crate::kernel::KeyedSteps {
+                steps: &self.steps,
+                dsteps: &self.dsteps,
+            };
+            if let Some(res) = crate::kernel::dispatch(
+                (n, m, r),
+                &self.sys,
+                &self.dsys,
+                &keyed,
+                prior,
+                span,
+                self.hold,
+                grad,
+                fisher.as_deref_mut(),
+            ) {
+                return res;
+            }
+        }
         self.dx = vec![DVector::zeros(n); k];
         self.dp = vec![DMatrix::zeros(n, n); k];
         grad.iter_mut().for_each(|g| *g = 0.0);
@@ -305,6 +343,36 @@ impl WindowLikelihood {
         self.steps.clear();
         let m = model.m();
         let r = model.r();
+        if trace.is_none() && !self.heap_only {
+            // The value alone: the stack kernel with no parameter sensitivities.
+            if let Some((t, _)) = &prior.predict_from {
+                if let Some(&t0) = span.t.first() {
+                    self.discrete(dt_key(t0 - t));
+                }
+            }
+            for w in span.t.windows(2) {
+                self.discrete(dt_key(w[1] - w[0]));
+            }
+            let none: Vec<Vec<Discrete>> = vec![vec![]; self.steps.len()];
+            let keyed = crate::kernel::KeyedSteps {
+                steps: &self.steps,
+                dsteps: &none,
+            };
+            let dims = (model.n(), m, r);
+            if let Some(res) = crate::kernel::dispatch(
+                dims,
+                &self.sys,
+                &[],
+                &keyed,
+                prior,
+                span,
+                self.hold,
+                &mut [],
+                None,
+            ) {
+                return res;
+            }
+        }
         if let Some(tr) = trace.as_deref_mut() {
             tr.predicted.clear();
             tr.filtered.clear();
@@ -459,6 +527,49 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn stack_kernel_equals_the_heap_path() {
+        let model = Model::from_json(crate::testdata::ROBOT, "robot-joint.json").unwrap();
+        let data = case_data("b");
+        for hold in [Hold::Zoh, Hold::Foh] {
+            let mut fast = WindowLikelihood::new(&model).with_hold(hold);
+            let mut heap = WindowLikelihood::new(&model).with_hold(hold).heap_only();
+            let s = 100;
+            let prior = WindowPrior {
+                state: Gaussian::new(
+                    DVector::from_column_slice(&data.x.as_ref().unwrap()[4 * (s - 1)..4 * s]),
+                    DMatrix::identity(4, 4) * 1e-6,
+                ),
+                predict_from: Some((data.t[s - 1], DVector::from_element(1, data.u[s - 1]))),
+            };
+            let span = Span {
+                t: &data.t[s..s + 20],
+                u: &data.u[s..s + 20],
+                y: &data.y[2 * s..2 * (s + 20)],
+                nll_from: 10,
+            };
+            let v1 = fast.nll(&model, &[0.7, 2.0], &prior, span, None).unwrap();
+            let v2 = heap.nll(&model, &[0.7, 2.0], &prior, span, None).unwrap();
+            assert!((v1 - v2).abs() <= 1e-12 * v2.abs(), "{v1} vs {v2}");
+            let (mut g1, mut g2) = ([0.0; 2], [0.0; 2]);
+            let (mut f1, mut f2) = (DMatrix::zeros(2, 2), DMatrix::zeros(2, 2));
+            let a = fast
+                .nll_grad(&model, &[0.7, 2.0], &prior, span, &mut g1, Some(&mut f1))
+                .unwrap();
+            let b = heap
+                .nll_grad(&model, &[0.7, 2.0], &prior, span, &mut g2, Some(&mut f2))
+                .unwrap();
+            assert!((a - b).abs() <= 1e-12 * b.abs(), "{a} vs {b}");
+            for i in 0..2 {
+                assert!(
+                    (g1[i] - g2[i]).abs() <= 1e-9 * g2[i].abs().max(1.0),
+                    "{g1:?} vs {g2:?}"
+                );
+            }
+            assert!((&f1 - &f2).amax() <= 1e-9 * f2.amax(), "{f1} vs {f2}");
         }
     }
 

@@ -1,0 +1,258 @@
+//! Stack-sized kernel of the sensitivity filter pass (the fit's hot loop) for common model sizes.
+//!
+//! [`crate::likelihood::WindowLikelihood::nll_grad`] is written over heap matrices (`DMatrix`),
+//! whatever the model's dimensions. For the sizes listed in [`dispatch`] the same equations run
+//! here on `SMatrix` values whose sizes are compile-time constants: no allocation per sample and
+//! unrolled small products. Both paths are tested to agree.
+
+use nalgebra::{DMatrix, SMatrix, SVector};
+
+use crate::discretize::{dt_key, Discrete, Hold};
+use crate::filter::{FilterError, LN_2PI};
+use crate::likelihood::{Span, WindowPrior};
+use crate::model::SystemMatrices;
+
+/// Most parameters the static kernel handles (more fall back to the heap path).
+pub const MAX_PARAMS: usize = 6;
+
+/// The per-key discretisation and its derivatives, as given to the kernel.
+pub struct KeyedSteps<'a> {
+    /// (cache key, Φ Γ Λ Qd) per distinct sampling interval.
+    pub steps: &'a [(i64, Discrete)],
+    /// ∂(Φ, Γ, Λ, Qd)/∂pᵢ per interval, parallel to `steps`.
+    pub dsteps: &'a [Vec<Discrete>],
+}
+
+fn s<const A: usize, const B: usize>(m: &DMatrix<f64>) -> SMatrix<f64, A, B> {
+    SMatrix::<f64, A, B>::from_fn(|i, j| m[(i, j)])
+}
+
+/// ∂Φ, ∂Γ, ∂Λ, ∂Qd by one parameter.
+type StepDerivative<const N: usize, const M: usize> = (
+    SMatrix<f64, N, N>,
+    SMatrix<f64, N, M>,
+    SMatrix<f64, N, M>,
+    SMatrix<f64, N, N>,
+);
+
+struct StaticStep<const N: usize, const M: usize> {
+    key: i64,
+    phi: SMatrix<f64, N, N>,
+    gamma: SMatrix<f64, N, M>,
+    lambda: SMatrix<f64, N, M>,
+    qd: SMatrix<f64, N, N>,
+    d: [StepDerivative<N, M>; MAX_PARAMS],
+}
+
+fn sym<const N: usize>(p: &mut SMatrix<f64, N, N>) {
+    for i in 0..N {
+        for j in 0..i {
+            let v = 0.5 * (p[(i, j)] + p[(j, i)]);
+            p[(i, j)] = v;
+            p[(j, i)] = v;
+        }
+    }
+}
+
+/// The sensitivity pass on stack matrices: NLL, gradient by p, optional Fisher information.
+#[allow(clippy::too_many_arguments)]
+pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
+    sys: &SystemMatrices,
+    dsys: &[SystemMatrices],
+    keyed: &KeyedSteps<'_>,
+    prior: &WindowPrior,
+    span: Span<'_>,
+    hold: Hold,
+    grad: &mut [f64],
+    mut fisher: Option<&mut DMatrix<f64>>,
+) -> Result<f64, FilterError> {
+    let k = dsys.len();
+    debug_assert!(k <= MAX_PARAMS);
+    let zero_step = || {
+        (
+            SMatrix::zeros(),
+            SMatrix::zeros(),
+            SMatrix::zeros(),
+            SMatrix::zeros(),
+        )
+    };
+    let steps: Vec<StaticStep<N, M>> = keyed
+        .steps
+        .iter()
+        .zip(keyed.dsteps)
+        .map(|((key, d), dd)| {
+            let key = *key;
+            let mut dv = [zero_step(); MAX_PARAMS];
+            for (slot, di) in dv.iter_mut().zip(dd) {
+                *slot = (s(&di.phi), s(&di.gamma), s(&di.lambda), s(&di.qd));
+            }
+            StaticStep {
+                key,
+                phi: s(&d.phi),
+                gamma: s(&d.gamma),
+                lambda: s(&d.lambda),
+                qd: s(&d.qd),
+                d: dv,
+            }
+        })
+        .collect();
+    let c: SMatrix<f64, R, N> = s(&sys.c);
+    let dm: SMatrix<f64, R, M> = s(&sys.d);
+    let rm: SMatrix<f64, R, R> = s(&sys.r);
+    let mut dc = [SMatrix::<f64, R, N>::zeros(); MAX_PARAMS];
+    let mut dd = [SMatrix::<f64, R, M>::zeros(); MAX_PARAMS];
+    let mut dr_mat = [SMatrix::<f64, R, R>::zeros(); MAX_PARAMS];
+    for i in 0..k {
+        dc[i] = s(&dsys[i].c);
+        dd[i] = s(&dsys[i].d);
+        dr_mat[i] = s(&dsys[i].r);
+    }
+    let mut x: SVector<f64, N> = SVector::from_fn(|i, _| prior.state.x[i]);
+    let mut p: SMatrix<f64, N, N> = s(&prior.state.p);
+    let mut dx = [SVector::<f64, N>::zeros(); MAX_PARAMS];
+    let mut dp = [SMatrix::<f64, N, N>::zeros(); MAX_PARAMS];
+    let mut sens_r = [SVector::<f64, R>::zeros(); MAX_PARAMS];
+    let mut sens_s = [SMatrix::<f64, R, R>::zeros(); MAX_PARAMS];
+    if let Some(f) = fisher.as_deref_mut() {
+        *f = DMatrix::zeros(k, k);
+    }
+    grad.iter_mut().for_each(|g| *g = 0.0);
+    let u_at = |idx: usize| SVector::<f64, M>::from_fn(|j, _| span.u[idx * M + j]);
+    let mut nll = 0.0;
+    for step in 0..span.len() {
+        let u_next = u_at(step);
+        let from = if step == 0 {
+            prior
+                .predict_from
+                .as_ref()
+                .map(|(t, u)| (*t, SVector::<f64, M>::from_fn(|j, _| u[j])))
+        } else {
+            Some((span.t[step - 1], u_at(step - 1)))
+        };
+        if let Some((t_prev, u_prev)) = from {
+            let key = dt_key(span.t[step] - t_prev);
+            let st = steps
+                .iter()
+                .find(|s| s.key == key)
+                .ok_or(FilterError::NonFinite)?;
+            let du = u_next - u_prev;
+            let phi_t = st.phi.transpose();
+            for i in 0..k {
+                let (dphi, dgamma, dlambda, dqd) = &st.d[i];
+                let mut dxi = dphi * x + st.phi * dx[i] + dgamma * u_prev;
+                if hold == Hold::Foh {
+                    dxi += dlambda * du;
+                }
+                let dphi_p_phit = dphi * p * phi_t;
+                let mut dpi = st.phi * dp[i] * phi_t + dphi_p_phit + dphi_p_phit.transpose() + dqd;
+                sym(&mut dpi);
+                dx[i] = dxi;
+                dp[i] = dpi;
+            }
+            x = st.phi * x + st.gamma * u_prev;
+            if hold == Hold::Foh {
+                x += st.lambda * du;
+            }
+            p = st.phi * p * phi_t + st.qd;
+            sym(&mut p);
+        }
+        let y = SVector::<f64, R>::from_fn(|j, _| span.y[step * R + j]);
+        let innov = y - c * x - dm * u_next;
+        let pct = p * c.transpose();
+        let s_mat = c * pct + rm;
+        let chol = s_mat.cholesky().ok_or(FilterError::NotPositiveDefinite)?;
+        let s_inv_r = chol.solve(&innov);
+        let ln_det: f64 = 2.0
+            * chol
+                .l_dirty()
+                .diagonal()
+                .iter()
+                .map(|v| v.ln())
+                .sum::<f64>();
+        let term = 0.5 * innov.dot(&s_inv_r) + 0.5 * ln_det + 0.5 * R as f64 * LN_2PI;
+        if !term.is_finite() {
+            return Err(FilterError::NonFinite);
+        }
+        let gain = chol.solve(&pct.transpose()).transpose();
+        let counts = step >= span.nll_from;
+        for i in 0..k {
+            let dri = -(dc[i] * x) - c * dx[i] - dd[i] * u_next;
+            let dc_pct = dc[i] * pct;
+            let dsi = dc_pct + dc_pct.transpose() + c * dp[i] * c.transpose() + dr_mat[i];
+            if counts {
+                let tr = chol.solve(&dsi).trace();
+                grad[i] += s_inv_r.dot(&dri) - 0.5 * s_inv_r.dot(&(dsi * s_inv_r)) + 0.5 * tr;
+                sens_r[i] = dri;
+                sens_s[i] = dsi;
+            }
+            let rhs = dp[i] * c.transpose() + p * dc[i].transpose() - gain * dsi;
+            let dk = chol.solve(&rhs.transpose()).transpose();
+            dx[i] += dk * innov + gain * dri;
+            let dk_s_kt = dk * s_mat * gain.transpose();
+            let mut dpi = dp[i] - dk_s_kt - dk_s_kt.transpose() - gain * dsi * gain.transpose();
+            sym(&mut dpi);
+            dp[i] = dpi;
+        }
+        if counts {
+            nll += term;
+            if let Some(f) = fisher.as_deref_mut() {
+                for i in 0..k {
+                    let si_r = chol.solve(&sens_r[i]);
+                    let si_s = chol.solve(&sens_s[i]);
+                    for j in 0..=i {
+                        let sj_s = chol.solve(&sens_s[j]);
+                        let v = sens_r[j].dot(&si_r) + 0.5 * (si_s * sj_s).trace();
+                        f[(i, j)] += v;
+                        if i != j {
+                            f[(j, i)] += v;
+                        }
+                    }
+                }
+            }
+        }
+        // Joseph-form update, as in `filter::update`.
+        x += gain * innov;
+        let ikc = SMatrix::<f64, N, N>::identity() - gain * c;
+        p = ikc * p * ikc.transpose() + gain * rm * gain.transpose();
+        sym(&mut p);
+    }
+    Ok(nll)
+}
+
+/// Runs the static kernel when the model's (n, m, r) is one of the compiled sizes and it has at
+/// most [`MAX_PARAMS`] parameters; `None` otherwise (the caller then uses the heap path).
+#[allow(clippy::too_many_arguments)]
+pub fn dispatch(
+    (n, m, r): (usize, usize, usize),
+    sys: &SystemMatrices,
+    dsys: &[SystemMatrices],
+    keyed: &KeyedSteps<'_>,
+    prior: &WindowPrior,
+    span: Span<'_>,
+    hold: Hold,
+    grad: &mut [f64],
+    fisher: Option<&mut DMatrix<f64>>,
+) -> Option<Result<f64, FilterError>> {
+    if dsys.len() > MAX_PARAMS {
+        return None;
+    }
+    macro_rules! sizes {
+        ($(($n:literal, $m:literal, $r:literal)),*) => {
+            match (n, m, r) {
+                $(($n, $m, $r) => Some(nll_grad_static::<$n, $m, $r>(sys, dsys, keyed, prior, span, hold, grad, fisher)),)*
+                _ => None,
+            }
+        };
+    }
+    // The robot joint (4, 1, 2) and small motor, oscillator and scalar models.
+    sizes!(
+        (4, 1, 2),
+        (2, 1, 1),
+        (2, 1, 2),
+        (3, 1, 1),
+        (3, 1, 2),
+        (1, 1, 1),
+        (1, 0, 1),
+        (2, 0, 1)
+    )
+}
