@@ -185,6 +185,28 @@ pub fn check_sample(
     Ok(())
 }
 
+/// The newest window's filter span (lead-in + window) as contiguous buffers, with its prior;
+/// built once per measurement and shared by the fit, the window pass and the diagnostics.
+#[derive(Debug, Clone, Default)]
+struct WindowSpan {
+    t: Vec<f64>,
+    u: Vec<f64>,
+    y: Vec<f64>,
+    nll_from: usize,
+    prior: Option<WindowPrior>,
+}
+
+impl WindowSpan {
+    fn span(&self) -> Span<'_> {
+        Span {
+            t: &self.t,
+            u: &self.u,
+            y: &self.y,
+            nll_from: self.nll_from,
+        }
+    }
+}
+
 /// One accepted sample in the ring buffer, with the running filter's estimate at it.
 #[derive(Debug, Clone)]
 struct Slot {
@@ -211,9 +233,7 @@ pub struct Estimator {
     running: RunningFilter,
     fault: FaultStatus,
     // Scratch for the contiguous span of a fit.
-    t_buf: Vec<f64>,
-    u_buf: Vec<f64>,
-    y_buf: Vec<f64>,
+    window: WindowSpan,
     trace: Trace,
     failed_fits: u64,
 }
@@ -254,9 +274,7 @@ impl Estimator {
                 deviating: vec![false; k],
                 ..Default::default()
             },
-            t_buf: vec![],
-            u_buf: vec![],
-            y_buf: vec![],
+            window: WindowSpan::default(),
             trace: Trace::default(),
             failed_fits: 0,
             model,
@@ -434,13 +452,29 @@ impl Estimator {
         })
     }
 
+    /// [`Estimator::step`] on sample `k` of a data set (of this estimator's model).
+    pub fn step_data(
+        &mut self,
+        data: &crate::data::DataSet,
+        k: usize,
+        fit: bool,
+    ) -> Result<Estimate, SampleError> {
+        let (m, r) = (self.model.m(), self.model.r());
+        self.step(
+            data.t[k],
+            &data.u[k * m..(k + 1) * m],
+            &data.y[k * r..(k + 1) * r],
+            fit,
+        )
+    }
+
     /// The current fault decision.
     pub fn fault(&self) -> &FaultStatus {
         &self.fault
     }
 
-    /// Copies the filter span (lead-in + window) into the scratch buffers and builds the prior.
-    fn prepare(&mut self) -> (WindowPrior, usize) {
+    /// Copies the filter span (lead-in + window) into the window buffers and builds the prior.
+    fn prepare(&mut self) {
         let n_win = self.cfg.window;
         let len = self.buffer.len();
         // The newest sample is in the buffer but the running filter has not reached it yet:
@@ -449,18 +483,19 @@ impl Estimator {
         let total_seen = self.seq as usize; // samples accepted including the newest
         let span_len = (n_win + lead).min(total_seen).min(len);
         let start = len - span_len;
-        self.t_buf.clear();
-        self.u_buf.clear();
-        self.y_buf.clear();
+        let w = &mut self.window;
+        w.t.clear();
+        w.u.clear();
+        w.y.clear();
         for s in self.buffer.range(start..) {
-            self.t_buf.push(s.t);
-            self.u_buf.extend_from_slice(&s.u);
-            self.y_buf.extend_from_slice(&s.y);
+            w.t.push(s.t);
+            w.u.extend_from_slice(&s.u);
+            w.y.extend_from_slice(&s.y);
         }
-        let nll_from = span_len - n_win.min(span_len);
+        w.nll_from = span_len - n_win.min(span_len);
         // The span starts at the stream's first sample when nothing was dropped before it.
         let at_stream_start = total_seen == span_len;
-        let prior = if at_stream_start {
+        w.prior = Some(if at_stream_start {
             WindowPrior {
                 state: Gaussian::new(self.model.x0.clone(), self.model.p0.clone()),
                 predict_from: None,
@@ -475,31 +510,27 @@ impl Estimator {
                 state,
                 predict_from: Some((before.t, DVector::from_column_slice(&before.u))),
             }
-        };
-        (prior, nll_from)
+        });
     }
 
+    /// Fits the newest window from the current estimate (warm start).
     fn fit(&mut self) -> FitResult {
-        let (prior, nll_from) = self.prepare();
-        let span = Span {
-            t: &self.t_buf,
-            u: &self.u_buf,
-            y: &self.y_buf,
-            nll_from,
-        };
+        self.prepare();
+        let w = &self.window;
+        let prior = w.prior.as_ref().expect("prepared just now");
         fit_window(
             &self.model,
             &mut self.lik,
-            &prior,
-            span,
+            prior,
+            w.span(),
             &self.p_hat,
             self.inv_hessian_z.as_deref(),
             &self.cfg.fit,
         )
     }
 
-    /// Expected (Fisher) information of the newest window at `p`, with the same window prior
-    /// as the fit; its inverse is the window's Cramér–Rao bound. `None` before the first full
+    /// Expected (Fisher) information at `p` of the window of the last fit, with the same window
+    /// prior; its inverse is the window's Cramér–Rao bound. `None` before the first full
     /// window, for models without exact gradients, or where the filter fails at `p`.
     pub fn fisher_at(&mut self, p: &[f64]) -> Option<nalgebra::DMatrix<f64>> {
         if (self.seq as usize) < self.cfg.window
@@ -507,51 +538,47 @@ impl Estimator {
         {
             return None;
         }
-        let (prior, nll_from) = self.prepare();
-        let span = Span {
-            t: &self.t_buf,
-            u: &self.u_buf,
-            y: &self.y_buf,
-            nll_from,
-        };
+        let w = &self.window;
         let mut g = vec![0.0; p.len()];
         let mut info = nalgebra::DMatrix::zeros(p.len(), p.len());
         self.lik
-            .nll_grad(&self.model, p, &prior, span, &mut g, Some(&mut info))
+            .nll_grad(
+                &self.model,
+                p,
+                w.prior.as_ref()?,
+                w.span(),
+                &mut g,
+                Some(&mut info),
+            )
             .ok()?;
         Some(info)
     }
 
-    /// NLL of the newest window at `p`, with the same window prior as the fit.
+    /// NLL at `p` of the window of the last fit, with the same window prior.
     pub fn nll_at(&mut self, p: &[f64]) -> Option<f64> {
-        let (prior, nll_from) = self.prepare();
-        let span = Span {
-            t: &self.t_buf,
-            u: &self.u_buf,
-            y: &self.y_buf,
-            nll_from,
-        };
-        self.lik.nll(&self.model, p, &prior, span, None).ok()
+        let w = &self.window;
+        self.lik
+            .nll(&self.model, p, w.prior.as_ref()?, w.span(), None)
+            .ok()
     }
 
     /// The window filter at p̂: filtered state at the newest sample and the smoothed window.
     fn window_pass(&mut self) -> Option<(Gaussian, Option<Smoothed>)> {
-        let (prior, nll_from) = self.prepare();
-        let span = Span {
-            t: &self.t_buf,
-            u: &self.u_buf,
-            y: &self.y_buf,
-            nll_from,
-        };
-        let p = self.p_hat.clone();
+        let w = &self.window;
         self.lik
-            .nll(&self.model, &p, &prior, span, Some(&mut self.trace))
+            .nll(
+                &self.model,
+                &self.p_hat,
+                w.prior.as_ref()?,
+                w.span(),
+                Some(&mut self.trace),
+            )
             .ok()?;
         let last = self.trace.filtered.last()?.clone();
         let smoothed = self.cfg.smooth.then(|| {
-            let sm = smoother::rts(&self.trace, nll_from);
+            let sm = smoother::rts(&self.trace, w.nll_from);
             Smoothed {
-                t: self.t_buf[nll_from..].to_vec(),
+                t: w.t[w.nll_from..].to_vec(),
                 x: sm.iter().map(|g| g.x.iter().copied().collect()).collect(),
             }
         });
@@ -601,15 +628,7 @@ mod tests {
         let model = Arc::new(robot());
         let mut est = Estimator::new("test", model, cfg);
         (0..data.len())
-            .map(|k| {
-                est.step(
-                    data.t[k],
-                    &data.u[k..k + 1],
-                    &data.y[2 * k..2 * k + 2],
-                    true,
-                )
-                .unwrap()
-            })
+            .map(|k| est.step_data(data, k, true).unwrap())
             .collect()
     }
 

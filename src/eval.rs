@@ -131,7 +131,7 @@ fn run_one(
 ) -> Result<RunResult, SimError> {
     let data = simulate(model, scenario, seed)?;
     let mut est = Estimator::new("eval", model.clone(), cfg.clone());
-    let (m, r, np) = (model.m(), model.r(), model.n_params());
+    let np = model.n_params();
     let nominal = model.nominal();
     let p_true = data
         .p
@@ -140,12 +140,7 @@ fn run_one(
     let mut out = vec![];
     for k in 0..data.len() {
         let e = est
-            .step(
-                data.t[k],
-                &data.u[k * m..(k + 1) * m],
-                &data.y[k * r..(k + 1) * r],
-                true,
-            )
+            .step_data(&data, k, true)
             .expect("simulated samples are valid");
         let Some(fit) = &e.fit else { continue };
         let truth = p_true[k * np..(k + 1) * np].to_vec();

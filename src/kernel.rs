@@ -15,12 +15,23 @@ use crate::model::SystemMatrices;
 /// Most parameters the static kernel handles (more fall back to the heap path).
 pub const MAX_PARAMS: usize = 6;
 
-/// The per-key discretisation and its derivatives, as given to the kernel.
-pub struct KeyedSteps<'a> {
+/// One filter pass as given to the kernel: the model at p, its derivatives, the discretised
+/// intervals, the prior and the samples.
+pub struct Pass<'a> {
+    /// A, B, G, C, D, R at p.
+    pub sys: &'a SystemMatrices,
+    /// Their derivatives by each parameter (empty: the value alone).
+    pub dsys: &'a [SystemMatrices],
     /// (cache key, Φ Γ Λ Qd) per distinct sampling interval.
     pub steps: &'a [(i64, Discrete)],
-    /// ∂(Φ, Γ, Λ, Qd)/∂pᵢ per interval, parallel to `steps`.
+    /// ∂(Φ, Γ, Λ, Qd)/∂pᵢ per interval, parallel to `steps` (inner vectors empty for the value).
     pub dsteps: &'a [Vec<Discrete>],
+    /// The window prior.
+    pub prior: &'a WindowPrior,
+    /// The samples.
+    pub span: Span<'a>,
+    /// The input hold.
+    pub hold: Hold,
 }
 
 fn s<const A: usize, const B: usize>(m: &DMatrix<f64>) -> SMatrix<f64, A, B> {
@@ -55,17 +66,19 @@ fn sym<const N: usize>(p: &mut SMatrix<f64, N, N>) {
 }
 
 /// The sensitivity pass on stack matrices: NLL, gradient by p, optional Fisher information.
-#[allow(clippy::too_many_arguments)]
 pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
-    sys: &SystemMatrices,
-    dsys: &[SystemMatrices],
-    keyed: &KeyedSteps<'_>,
-    prior: &WindowPrior,
-    span: Span<'_>,
-    hold: Hold,
+    pass: &Pass<'_>,
     grad: &mut [f64],
     mut fisher: Option<&mut DMatrix<f64>>,
 ) -> Result<f64, FilterError> {
+    let Pass {
+        sys,
+        dsys,
+        prior,
+        span,
+        hold,
+        ..
+    } = *pass;
     let k = dsys.len();
     debug_assert!(k <= MAX_PARAMS);
     let zero_step = || {
@@ -76,10 +89,10 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             SMatrix::zeros(),
         )
     };
-    let steps: Vec<StaticStep<N, M>> = keyed
+    let steps: Vec<StaticStep<N, M>> = pass
         .steps
         .iter()
-        .zip(keyed.dsteps)
+        .zip(pass.dsteps)
         .map(|((key, d), dd)| {
             let key = *key;
             let mut dv = [zero_step(); MAX_PARAMS];
@@ -221,25 +234,19 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
 
 /// Runs the static kernel when the model's (n, m, r) is one of the compiled sizes and it has at
 /// most [`MAX_PARAMS`] parameters; `None` otherwise (the caller then uses the heap path).
-#[allow(clippy::too_many_arguments)]
 pub fn dispatch(
     (n, m, r): (usize, usize, usize),
-    sys: &SystemMatrices,
-    dsys: &[SystemMatrices],
-    keyed: &KeyedSteps<'_>,
-    prior: &WindowPrior,
-    span: Span<'_>,
-    hold: Hold,
+    pass: &Pass<'_>,
     grad: &mut [f64],
     fisher: Option<&mut DMatrix<f64>>,
 ) -> Option<Result<f64, FilterError>> {
-    if dsys.len() > MAX_PARAMS {
+    if pass.dsys.len() > MAX_PARAMS {
         return None;
     }
     macro_rules! sizes {
         ($(($n:literal, $m:literal, $r:literal)),*) => {
             match (n, m, r) {
-                $(($n, $m, $r) => Some(nll_grad_static::<$n, $m, $r>(sys, dsys, keyed, prior, span, hold, grad, fisher)),)*
+                $(($n, $m, $r) => Some(nll_grad_static::<$n, $m, $r>(pass, grad, fisher)),)*
                 _ => None,
             }
         };

@@ -156,21 +156,18 @@ impl WindowLikelihood {
             for w in span.t.windows(2) {
                 self.discrete_with_derivatives(dt_key(w[1] - w[0]), k);
             }
-            let keyed = crate::kernel::KeyedSteps {
+            let pass = crate::kernel::Pass {
+                sys: &self.sys,
+                dsys: &self.dsys,
                 steps: &self.steps,
                 dsteps: &self.dsteps,
-            };
-            if let Some(res) = crate::kernel::dispatch(
-                (n, m, r),
-                &self.sys,
-                &self.dsys,
-                &keyed,
                 prior,
                 span,
-                self.hold,
-                grad,
-                fisher.as_deref_mut(),
-            ) {
+                hold: self.hold,
+            };
+            if let Some(res) =
+                crate::kernel::dispatch((n, m, r), &pass, grad, fisher.as_deref_mut())
+            {
                 return res;
             }
         }
@@ -354,22 +351,16 @@ impl WindowLikelihood {
                 self.discrete(dt_key(w[1] - w[0]));
             }
             let none: Vec<Vec<Discrete>> = vec![vec![]; self.steps.len()];
-            let keyed = crate::kernel::KeyedSteps {
+            let pass = crate::kernel::Pass {
+                sys: &self.sys,
+                dsys: &[],
                 steps: &self.steps,
                 dsteps: &none,
-            };
-            let dims = (model.n(), m, r);
-            if let Some(res) = crate::kernel::dispatch(
-                dims,
-                &self.sys,
-                &[],
-                &keyed,
                 prior,
                 span,
-                self.hold,
-                &mut [],
-                None,
-            ) {
+                hold: self.hold,
+            };
+            if let Some(res) = crate::kernel::dispatch((model.n(), m, r), &pass, &mut [], None) {
                 return res;
             }
         }

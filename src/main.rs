@@ -166,18 +166,12 @@ fn fit(
     cfg: EstimatorConfig,
     data: &kfml::data::DataSet,
 ) -> Result<()> {
-    let (m, r) = (model.m(), model.r());
     let mut est = Estimator::new(stream, model, cfg);
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());
     for k in 0..data.len() {
         let e = est
-            .step(
-                data.t[k],
-                &data.u[k * m..(k + 1) * m],
-                &data.y[k * r..(k + 1) * r],
-                true,
-            )
+            .step_data(data, k, true)
             .with_context(|| format!("sample {k} (t = {})", data.t[k]))?;
         serde_json::to_writer(&mut out, &e)?;
         out.write_all(b"\n")?;

@@ -22,17 +22,9 @@ fn run_case(scenario: &str, seed: u64) -> Run {
     let mut cfg = cfg;
     cfg.detect.history = cfg.window;
     let mut est = Estimator::new("robot", model.clone(), cfg);
-    let (m, r, np) = (model.m(), model.r(), model.n_params());
+    let np = model.n_params();
     let estimates = (0..data.len())
-        .map(|k| {
-            est.step(
-                data.t[k],
-                &data.u[k * m..(k + 1) * m],
-                &data.y[k * r..(k + 1) * r],
-                true,
-            )
-            .unwrap()
-        })
+        .map(|k| est.step_data(&data, k, true).unwrap())
         .collect();
     let p = data.p.clone().unwrap();
     Run {
