@@ -282,6 +282,13 @@ impl Estimator {
         }
     }
 
+    /// The same estimator with its likelihood on the heap-matrix path only (no stack kernel), to
+    /// check and time the kernel against it.
+    pub fn heap_only(mut self) -> Self {
+        self.lik = self.lik.heap_only();
+        self
+    }
+
     /// The model.
     pub fn model(&self) -> &Arc<Model> {
         &self.model
@@ -781,5 +788,32 @@ mod tests {
             d.discretize(&sys, w[1] - w[0]);
         }
         d.cached_intervals() > 1
+    }
+
+    #[test]
+    fn stack_kernel_leaves_the_estimates_unchanged() {
+        // The optimised path (stack kernel) against the heap path, whole sliding runs.
+        for (case, n) in [("a", 30), ("b", 10)] {
+            let data = case_data(case);
+            let model = Arc::new(robot());
+            let cfg = EstimatorConfig {
+                window: n,
+                ..Default::default()
+            };
+            let mut fast = Estimator::new("s", model.clone(), cfg.clone());
+            let mut slow = Estimator::new("s", model, cfg).heap_only();
+            let mut worst = 0.0f64;
+            for k in 0..data.len() {
+                let a = fast.step_data(&data, k, true).unwrap();
+                let b = slow.step_data(&data, k, true).unwrap();
+                for (x, y) in a.parameters.values().zip(b.parameters.values()) {
+                    worst = worst.max((x / y - 1.0).abs());
+                }
+            }
+            assert!(
+                worst <= 1e-6,
+                "case {case}: worst relative difference {worst:e}"
+            );
+        }
     }
 }
