@@ -374,25 +374,21 @@ impl Estimator {
             let nll_hat = result.nll;
             // The window filter at p̂: its state at t, the smoother and (for lrt) NLL(p_nominal).
             window_state = self.window_pass();
-            let nll_nominal = if self.detector.needs_nominal_nll() {
-                self.nll_at(&self.model.nominal())
-            } else {
-                None
-            };
-            let ev = WindowEvidence {
-                t,
-                estimate: &self.p_hat,
-                std: &self.std,
-                nominal: &self
-                    .model
-                    .parameters
-                    .iter()
-                    .map(|p| p.nominal)
-                    .collect::<Vec<_>>(),
-                nll: nll_nominal.map(|nom| (nll_hat, nom)),
-            };
             // A failed fit keeps the last decision: there is no new evidence.
             if accepted {
+                let nominal = self.model.nominal();
+                let nll_nominal = if self.detector.needs_nominal_nll() {
+                    self.nll_at(&nominal)
+                } else {
+                    None
+                };
+                let ev = WindowEvidence {
+                    t,
+                    estimate: &self.p_hat,
+                    std: &self.std,
+                    nominal: &nominal,
+                    nll: nll_nominal.map(|nom| (nll_hat, nom)),
+                };
                 self.fault = self.detector.observe(ev);
             }
             fit_info = Some(FitInfo {
