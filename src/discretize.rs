@@ -89,20 +89,6 @@ impl Discrete {
     }
 }
 
-/// Φ and Γ from one exponential of the augmented matrix [[A, B], [0, 0]]·dt.
-pub fn phi_gamma(a: &DMatrix<f64>, b: &DMatrix<f64>, dt: f64) -> (DMatrix<f64>, DMatrix<f64>) {
-    let n = a.nrows();
-    let m = b.ncols();
-    let mut aug = DMatrix::zeros(n + m, n + m);
-    aug.view_mut((0, 0), (n, n)).copy_from(&(a * dt));
-    aug.view_mut((0, n), (n, m)).copy_from(&(b * dt));
-    let e = aug.exp();
-    (
-        e.view((0, 0), (n, n)).into_owned(),
-        e.view((0, n), (n, m)).into_owned(),
-    )
-}
-
 /// Φ, Γ and the first-order-hold Λ from one exponential of [[A, B, 0], [0, 0, I/dt], [0, 0, 0]]·dt.
 pub fn phi_gamma_lambda(
     a: &DMatrix<f64>,
@@ -250,11 +236,6 @@ impl Discretizer {
                 *out = d;
             }
         }
-    }
-
-    /// Whether [`Discretizer::derivative_into`] is available (A parameter-free).
-    pub fn has_derivative(&self) -> bool {
-        self.constant_a
     }
 
     /// Writes ∂Φ, ∂Γ, ∂Qd by one parameter into `out`, from the model's matrices `sys` and
