@@ -1,11 +1,12 @@
 //! Exact discretisation of the continuous-time model over a sampling interval dt (SPEC §3).
 //!
-//! Φ = e^{A dt} and Γ = ∫₀^dt e^{As} ds · B come from one exponential of [[A, B], [0, 0]]·dt;
+//! Φ = e^{A dt}, Γ = ∫₀^dt e^{As} ds · B and the first-order-hold
+//! Λ = ∫₀^dt e^{A(dt−s)} B (s/dt) ds all come from one exponential of the 3-block matrix
+//! [[A, B, 0], [0, 0, I/dt], [0, 0, 0]]·dt (its top row of blocks is [Φ, Γ, Λ]);
 //! Qd = ∫₀^dt e^{As} G Gᵀ e^{Aᵀs} ds from Van Loan's exponential of [[−A, GGᵀ], [0, Aᵀ]]·dt.
-//! The input is held constant over the step (zero-order hold), or moves linearly from u_{k−1} to
-//! u_k (first-order hold): then x_k = Φ x_{k−1} + Γ u_{k−1} + Λ (u_k − u_{k−1}) with
-//! Λ = ∫₀^dt e^{A(dt−s)} B (s/dt) ds, the top-right block of one exponential of the 3-block
-//! matrix [[A, B, 0], [0, 0, I/dt], [0, 0, 0]]·dt.
+//! The input is held constant over the step (zero-order hold: x_k = Φ x_{k−1} + Γ u_{k−1}), or
+//! moves linearly from u_{k−1} to u_k (first-order hold: x_k = Φ x_{k−1} + Γ u_{k−1} +
+//! Λ (u_k − u_{k−1})).
 //!
 //! [`Discretizer`] caches, per distinct dt, everything that does not depend on the parameters:
 //! when A is parameter-free, Φ, Ψ = ∫₀^dt e^{As} ds and the Van Loan images of a basis of the
