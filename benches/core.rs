@@ -10,7 +10,6 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use kfml::data::{parse_csv, DataSet};
 use kfml::discretize::{discretize, Discretizer};
 use kfml::estimator::{Estimator, EstimatorConfig};
-use kfml::filter::Gaussian;
 use kfml::fit::{fit_window, FitOptions};
 use kfml::likelihood::{Span, Trace, WindowLikelihood, WindowPrior};
 use kfml::model::Model;
@@ -40,10 +39,7 @@ fn span(data: &DataSet, s: usize, n: usize) -> Span<'_> {
 }
 
 fn prior(model: &Model) -> WindowPrior {
-    WindowPrior {
-        state: Gaussian::new(model.x0.clone(), model.p0.clone()),
-        predict_from: None,
-    }
+    WindowPrior::initial(model)
 }
 
 fn bench_discretize(c: &mut Criterion) {

@@ -499,10 +499,7 @@ impl Estimator {
         // The span starts at the stream's first sample when nothing was dropped before it.
         let at_stream_start = total_seen == span_len;
         w.prior = Some(if at_stream_start {
-            WindowPrior {
-                state: Gaussian::new(self.model.x0.clone(), self.model.p0.clone()),
-                predict_from: None,
-            }
+            WindowPrior::initial(&self.model)
         } else {
             let before = &self.buffer[start - 1];
             let mut state = before.filtered.clone();

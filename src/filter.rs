@@ -52,6 +52,13 @@ pub struct UpdateTerm {
     pub nll: f64,
 }
 
+/// One sample's NLL term ½ rᵀS⁻¹r + ½ ln det S + (r/2) ln 2π, from rᵀS⁻¹r and the diagonal of
+/// the Cholesky factor L of S (ln det S = 2 Σ ln Lᵢᵢ); shared by every filter pass.
+pub fn innovation_nll(mahalanobis: f64, l_diagonal: impl Iterator<Item = f64>, r: usize) -> f64 {
+    let half_ln_det: f64 = l_diagonal.map(f64::ln).sum();
+    0.5 * mahalanobis + half_ln_det + 0.5 * r as f64 * LN_2PI
+}
+
 /// Time update: x⁻ = Φ x + Γ u, P⁻ = Φ P Φᵀ + Qd (symmetrised), in place.
 pub fn predict(state: &mut Gaussian, d: &Discrete, u: &[f64]) {
     let mut x = &d.phi * &state.x;
@@ -109,16 +116,12 @@ pub fn update(
         .clone()
         .cholesky()
         .ok_or(FilterError::NotPositiveDefinite)?;
-    let ln_det: f64 = 2.0
-        * chol
-            .l_dirty()
-            .diagonal()
-            .iter()
-            .map(|v| v.ln())
-            .sum::<f64>();
     let s_inv_r = chol.solve(&innovation);
-    let mahal = innovation.dot(&s_inv_r);
-    let nll = 0.5 * mahal + 0.5 * ln_det + 0.5 * r_dim as f64 * LN_2PI;
+    let nll = innovation_nll(
+        innovation.dot(&s_inv_r),
+        chol.l_dirty().diagonal().iter().copied(),
+        r_dim,
+    );
     if !nll.is_finite() {
         return Err(FilterError::NonFinite);
     }

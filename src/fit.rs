@@ -556,7 +556,6 @@ pub fn fit_window(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::filter::Gaussian;
     use crate::testdata::{case_data, robot};
 
     #[test]
@@ -564,10 +563,7 @@ mod tests {
         let model = robot();
         let data = case_data("a");
         let mut lik = WindowLikelihood::new(&model);
-        let prior = WindowPrior {
-            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
-            predict_from: None,
-        };
+        let prior = WindowPrior::initial(&model);
         let span = Span {
             t: &data.t[..30],
             u: &data.u[..30],

@@ -8,7 +8,7 @@
 use nalgebra::{DMatrix, SMatrix, SVector};
 
 use crate::discretize::{dt_key, Discrete, Hold};
-use crate::filter::{FilterError, LN_2PI};
+use crate::filter::{innovation_nll, FilterError};
 use crate::likelihood::{Span, WindowPrior};
 use crate::model::SystemMatrices;
 
@@ -175,14 +175,11 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
         let s_mat = c * pct + rm;
         let chol = s_mat.cholesky().ok_or(FilterError::NotPositiveDefinite)?;
         let s_inv_r = chol.solve(&innov);
-        let ln_det: f64 = 2.0
-            * chol
-                .l_dirty()
-                .diagonal()
-                .iter()
-                .map(|v| v.ln())
-                .sum::<f64>();
-        let term = 0.5 * innov.dot(&s_inv_r) + 0.5 * ln_det + 0.5 * R as f64 * LN_2PI;
+        let term = innovation_nll(
+            innov.dot(&s_inv_r),
+            chol.l_dirty().diagonal().iter().copied(),
+            R,
+        );
         if !term.is_finite() {
             return Err(FilterError::NonFinite);
         }

@@ -46,6 +46,16 @@ pub struct WindowPrior {
     pub predict_from: Option<(f64, DVector<f64>)>,
 }
 
+impl WindowPrior {
+    /// The model's (x0, P0) as the predicted prior of the stream's first sample.
+    pub fn initial(model: &Model) -> Self {
+        WindowPrior {
+            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
+            predict_from: None,
+        }
+    }
+}
+
 /// Everything the filter produced over a span, for the smoother and the published state.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Trace {
@@ -224,15 +234,11 @@ impl WindowLikelihood {
                 .cholesky()
                 .ok_or(FilterError::NotPositiveDefinite)?;
             let s_inv_r = chol.solve(&innov);
-            let ln_det: f64 = 2.0
-                * chol
-                    .l_dirty()
-                    .diagonal()
-                    .iter()
-                    .map(|v| v.ln())
-                    .sum::<f64>();
-            let term =
-                0.5 * innov.dot(&s_inv_r) + 0.5 * ln_det + 0.5 * r as f64 * crate::filter::LN_2PI;
+            let term = filter::innovation_nll(
+                innov.dot(&s_inv_r),
+                chol.l_dirty().diagonal().iter().copied(),
+                r,
+            );
             if !term.is_finite() {
                 return Err(FilterError::NonFinite);
             }
@@ -484,10 +490,7 @@ mod tests {
                     predict_from: Some((data.t[s - 1], DVector::from_element(1, data.u[s - 1]))),
                 }
             } else {
-                WindowPrior {
-                    state: Gaussian::new(model.x0.clone(), model.p0.clone()),
-                    predict_from: None,
-                }
+                WindowPrior::initial(&model)
             };
             let e = s + 60;
             let span = Span {
@@ -578,10 +581,7 @@ mod tests {
         let u = vec![1.5; n];
         let y: Vec<f64> = (0..n).map(|k| 3.0 + 0.1 * (k as f64).sin()).collect();
         let mut lik = WindowLikelihood::new(&model);
-        let prior = WindowPrior {
-            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
-            predict_from: None,
-        };
+        let prior = WindowPrior::initial(&model);
         let span = Span {
             t: &t,
             u: &u,
@@ -609,10 +609,7 @@ mod tests {
         let model = Model::from_json(crate::testdata::ROBOT, "robot-joint.json").unwrap();
         let data = case_data("a");
         let mut lik = WindowLikelihood::new(&model);
-        let prior = WindowPrior {
-            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
-            predict_from: None,
-        };
+        let prior = WindowPrior::initial(&model);
         let p = [1.0, 1.0];
         let span = |from| Span {
             t: &data.t[..20],

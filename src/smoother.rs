@@ -54,10 +54,7 @@ mod tests {
         let t = [0.0, 1.0, 2.0, 3.0, 4.0];
         let y = [0.3, -0.2, 0.9, 1.4, 0.8];
         let mut lik = WindowLikelihood::new(&model);
-        let prior = WindowPrior {
-            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
-            predict_from: None,
-        };
+        let prior = WindowPrior::initial(&model);
         let mut trace = Trace::default();
         let span = Span {
             t: &t,
@@ -86,10 +83,7 @@ mod tests {
         let model = robot();
         let data = case_data("a");
         let mut lik = WindowLikelihood::new(&model);
-        let prior = WindowPrior {
-            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
-            predict_from: None,
-        };
+        let prior = WindowPrior::initial(&model);
         let mut trace = Trace::default();
         let span = Span {
             t: &data.t[..60],
