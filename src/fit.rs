@@ -164,22 +164,54 @@ impl Problem<'_> {
         Ok(g)
     }
 
-    /// Hessian in z by central differences of the NLL (f0 = NLL at z).
+    /// The window's Fisher information in z, J F J with J = dp/dz (exact models only): an
+    /// approximation of the Hessian from one sensitivity pass, to start BFGS on a cold window.
+    fn fisher_z(&self, z: &[f64]) -> Result<DMatrix<f64>, ArgminError> {
+        let k = z.len();
+        self.evaluations.set(self.evaluations.get() + 1);
+        let p = self.params_of(z);
+        let mut g = vec![0.0; k];
+        let mut info = DMatrix::zeros(k, k);
+        self.lik
+            .borrow_mut()
+            .nll_grad(
+                self.model,
+                &p,
+                self.prior,
+                self.span,
+                &mut g,
+                Some(&mut info),
+            )
+            .map_err(|e| ArgminError::msg(format!("NLL at p = {p:?}: {e}")))?;
+        let jac: Vec<f64> = self
+            .domains
+            .iter()
+            .zip(z)
+            .map(|(d, &z)| d.dp_dz(z))
+            .collect();
+        Ok(DMatrix::from_fn(k, k, |i, j| {
+            jac[i] * info[(i, j)] * jac[j]
+        }))
+    }
+
+    /// Hessian in z by differences (f0 = NLL at z): of the exact gradient where there is one,
+    /// else central second differences of the NLL.
     fn hessian_z(&self, z: &[f64], f0: f64) -> Result<DMatrix<f64>, ArgminError> {
         let k = z.len();
         if self.exact {
-            // Central differences of the exact gradient, symmetrised.
+            // Forward differences of the exact gradient (k passes; the gradient at z is the
+            // optimiser's last evaluation), symmetrised. Their O(h) error, h = 1e-5, is far
+            // below what a standard error needs.
+            let g0 = self.value_grad_z(z)?.1;
             let mut h = DMatrix::zeros(k, k);
             let mut zz = z.to_vec();
             for j in 0..k {
                 let hj = 1e-5 * z[j].abs().max(1.0);
                 zz[j] = z[j] + hj;
                 let gp = self.value_grad_z(&zz)?.1;
-                zz[j] = z[j] - hj;
-                let gm = self.value_grad_z(&zz)?.1;
                 zz[j] = z[j];
                 for i in 0..k {
-                    h[(i, j)] = (gp[i] - gm[i]) / (2.0 * hj);
+                    h[(i, j)] = (gp[i] - g0[i]) / hj;
                 }
             }
             return Ok((&h + h.transpose()) * 0.5);
@@ -239,14 +271,30 @@ impl Gradient for Problem<'_> {
 /// argmin's iteration state for this solver: parameters, gradient and inverse Hessian as vectors.
 type BfgsState = IterState<Vec<f64>, Vec<f64>, (), Vec<Vec<f64>>, (), f64>;
 
+/// The line search: Moré–Thuente (strong Wolfe conditions) from the unit step. A warm-started
+/// quasi-Newton step usually meets them at once, so most iterations cost one filter pass
+/// (which also yields the gradient for the next one).
+type LineSearchKind = MoreThuenteLineSearch<Vec<f64>, Vec<f64>, f64>;
+
+/// Largest change of any unconstrained coordinate in one iteration (a factor e² on a positive
+/// parameter): far from the optimum the quasi-Newton step can be absurdly long.
+const MAX_STEP_Z: f64 = 2.0;
+
 /// BFGS with curvature safeguards, on argmin's [`Solver`] trait.
 #[derive(Clone)]
 struct SafeBfgs {
-    linesearch: MoreThuenteLineSearch<Vec<f64>, Vec<f64>, f64>,
+    linesearch: LineSearchKind,
     tol_grad: f64,
     /// Set when the line search could not improve the cost: the fit ends there.
     stalled: bool,
+    /// Set when the quasi-Newton step promises less decrease than the NLL's rounding: no
+    /// further progress can be verified, the fit has converged.
+    at_noise_floor: bool,
 }
+
+/// Relative size, to 1 + |NLL|, of a predicted decrease too small to verify: the window NLL is
+/// a sum of N terms each rounded at ≈ 1e-16 relative.
+const NOISE_FLOOR: f64 = 1e-12;
 
 fn mat_vec(h: &[Vec<f64>], g: &[f64]) -> Vec<f64> {
     h.iter()
@@ -308,6 +356,16 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
             h = scaled_identity(k, 1.0 / gnorm.max(1e-300));
             d = mat_vec(&h, &g).into_iter().map(|v| -v).collect();
         }
+        let longest = d.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+        if longest > MAX_STEP_Z {
+            d.iter_mut().for_each(|v| *v *= MAX_STEP_Z / longest);
+        }
+        let slope = dot(&g, &d);
+        // (A small gradient as well: a poor H must not stop the fit early.)
+        if gnorm < 1e3 * self.tol_grad && -0.5 * slope < NOISE_FLOOR * (1.0 + cost.abs()) {
+            self.at_noise_floor = true;
+            return Ok((state.param(x).gradient(g).inv_hessian(h).cost(cost), None));
+        }
         self.linesearch.search_direction(d);
         self.linesearch.initial_step_length(1.0)?;
         let ls_problem = *problem
@@ -357,7 +415,8 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
             .get_gradient()
             .map(|g| dot(g, g).sqrt())
             .unwrap_or(f64::INFINITY);
-        if g < self.tol_grad {
+        if g < self.tol_grad || self.at_noise_floor {
+            self.at_noise_floor = false;
             return TerminationStatus::Terminated(TerminationReason::SolverConverged);
         }
         if self.stalled {
@@ -471,35 +530,43 @@ pub fn fit_window(
         error: Some(msg),
     };
 
-    // Initial inverse Hessian: the previous window's, else from a difference Hessian at z0.
+    // Initial inverse Hessian: the previous window's, else the inverse of a difference Hessian
+    // at z0 (far from the optimum the observed Hessian, not the Fisher information, keeps the
+    // first step in range), else the inverse Fisher information.
     let h0: Vec<Vec<f64>> = match inv_hessian_z {
         Some(h) if h.len() == k => h.to_vec(),
         _ => {
-            let f0 = match problem.nll_z(&z0) {
-                Ok(f) => f,
+            let hz = problem
+                .nll_z(&z0)
+                .and_then(|f0| problem.hessian_z(&z0, f0))
+                .ok()
+                .filter(|h| h.clone().cholesky().is_some());
+            let hz = match hz {
+                Some(h) => Ok(h),
+                None if problem.exact => problem.fisher_z(&z0),
+                None => Ok(DMatrix::identity(k, k) * 1e3),
+            };
+            let hz = match hz {
+                Ok(h) => h,
                 Err(e) => return fail(&problem, e.to_string()),
             };
-            let diag_fallback = |scale: f64| {
-                (0..k)
-                    .map(|i| (0..k).map(|j| if i == j { scale } else { 0.0 }).collect())
-                    .collect()
-            };
-            match problem.hessian_z(&z0, f0).ok().and_then(|h| h.cholesky()) {
+            match hz.cholesky() {
                 Some(ch) => {
                     let inv = ch.inverse();
                     (0..k)
                         .map(|i| (0..k).map(|j| inv[(i, j)]).collect())
                         .collect()
                 }
-                None => diag_fallback(1e-3),
+                None => scaled_identity(k, 1e-3),
             }
         }
     };
 
     let solver = SafeBfgs {
-        linesearch: MoreThuenteLineSearch::new(),
+        linesearch: LineSearchKind::new(),
         tol_grad: opts.tol_grad,
         stalled: false,
+        at_noise_floor: false,
     };
     let run = Executor::new(problem, solver)
         .configure(|s| {

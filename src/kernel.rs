@@ -150,13 +150,15 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
                 .ok_or(FilterError::NonFinite)?;
             let du = u_next - u_prev;
             let phi_t = st.phi.transpose();
+            // P Φᵀ is shared by the predicted covariance and every ∂Φ P Φᵀ term.
+            let p_phit = p * phi_t;
             for i in 0..k {
                 let (dphi, dgamma, dlambda, dqd) = &st.d[i];
                 let mut dxi = dphi * x + st.phi * dx[i] + dgamma * u_prev;
                 if hold == Hold::Foh {
                     dxi += dlambda * du;
                 }
-                let dphi_p_phit = dphi * p * phi_t;
+                let dphi_p_phit = dphi * p_phit;
                 let mut dpi = st.phi * dp[i] * phi_t + dphi_p_phit + dphi_p_phit.transpose() + dqd;
                 sym(&mut dpi);
                 dx[i] = dxi;
@@ -166,7 +168,7 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             if hold == Hold::Foh {
                 x += st.lambda * du;
             }
-            p = st.phi * p * phi_t + st.qd;
+            p = st.phi * p_phit + st.qd;
             sym(&mut p);
         }
         let y = SVector::<f64, R>::from_fn(|j, _| span.y[step * R + j]);
@@ -174,7 +176,9 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
         let pct = p * c.transpose();
         let s_mat = c * pct + rm;
         let chol = s_mat.cholesky().ok_or(FilterError::NotPositiveDefinite)?;
-        let s_inv_r = chol.solve(&innov);
+        // S⁻¹ once (R × R): every solve of the pass becomes a small product.
+        let s_inv = chol.inverse();
+        let s_inv_r = s_inv * innov;
         let term = innovation_nll(
             innov.dot(&s_inv_r),
             chol.l_dirty().diagonal().iter().copied(),
@@ -183,22 +187,24 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
         if !term.is_finite() {
             return Err(FilterError::NonFinite);
         }
-        let gain = chol.solve(&pct.transpose()).transpose();
+        let gain = pct * s_inv;
         let counts = step >= span.nll_from;
         for i in 0..k {
             let dri = -(dc[i] * x) - c * dx[i] - dd[i] * u_next;
             let dc_pct = dc[i] * pct;
             let dsi = dc_pct + dc_pct.transpose() + c * dp[i] * c.transpose() + dr_mat[i];
             if counts {
-                let tr = chol.solve(&dsi).trace();
+                // tr(S⁻¹ ∂S) for symmetric S⁻¹ and ∂S: the sum of their elementwise product.
+                let tr = s_inv.component_mul(&dsi).sum();
                 grad[i] += s_inv_r.dot(&dri) - 0.5 * s_inv_r.dot(&(dsi * s_inv_r)) + 0.5 * tr;
                 sens_r[i] = dri;
                 sens_s[i] = dsi;
             }
             let rhs = dp[i] * c.transpose() + p * dc[i].transpose() - gain * dsi;
-            let dk = chol.solve(&rhs.transpose()).transpose();
+            let dk = rhs * s_inv;
             dx[i] += dk * innov + gain * dri;
-            let dk_s_kt = dk * s_mat * gain.transpose();
+            // ∂K S Kᵀ = rhs S⁻¹ S Kᵀ = rhs Kᵀ.
+            let dk_s_kt = rhs * gain.transpose();
             let mut dpi = dp[i] - dk_s_kt - dk_s_kt.transpose() - gain * dsi * gain.transpose();
             sym(&mut dpi);
             dp[i] = dpi;
@@ -206,12 +212,14 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
         if counts {
             nll += term;
             if let Some(f) = fisher.as_deref_mut() {
+                let mut si_s = [SMatrix::<f64, R, R>::zeros(); MAX_PARAMS];
                 for i in 0..k {
-                    let si_r = chol.solve(&sens_r[i]);
-                    let si_s = chol.solve(&sens_s[i]);
+                    si_s[i] = s_inv * sens_s[i];
+                }
+                for i in 0..k {
+                    let si_r = s_inv * sens_r[i];
                     for j in 0..=i {
-                        let sj_s = chol.solve(&sens_s[j]);
-                        let v = sens_r[j].dot(&si_r) + 0.5 * (si_s * sj_s).trace();
+                        let v = sens_r[j].dot(&si_r) + 0.5 * (si_s[i] * si_s[j]).trace();
                         f[(i, j)] += v;
                         if i != j {
                             f[(j, i)] += v;
