@@ -46,6 +46,24 @@ type StepDerivative<const N: usize, const M: usize> = (
     SMatrix<f64, N, N>,
 );
 
+/// Which derivative blocks of one parameter are non-zero anywhere in the pass: a parameter
+/// usually enters one or two of the system matrices, and the kernel skips the products of the
+/// others.
+#[derive(Clone, Copy, Default)]
+struct Enters {
+    phi: bool,
+    gamma: bool,
+    lambda: bool,
+    qd: bool,
+    c: bool,
+    d: bool,
+    r: bool,
+}
+
+fn nonzero(m: &DMatrix<f64>) -> bool {
+    m.iter().any(|v| *v != 0.0)
+}
+
 struct StaticStep<const N: usize, const M: usize> {
     key: i64,
     phi: SMatrix<f64, N, N>,
@@ -112,6 +130,20 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
     let c: SMatrix<f64, R, N> = s(&sys.c);
     let dm: SMatrix<f64, R, M> = s(&sys.d);
     let rm: SMatrix<f64, R, R> = s(&sys.r);
+    let mut enters = [Enters::default(); MAX_PARAMS];
+    for (i, e) in enters.iter_mut().enumerate().take(k) {
+        for dd in pass.dsteps {
+            if let Some(di) = dd.get(i) {
+                e.phi |= nonzero(&di.phi);
+                e.gamma |= nonzero(&di.gamma);
+                e.lambda |= nonzero(&di.lambda);
+                e.qd |= nonzero(&di.qd);
+            }
+        }
+        e.c = nonzero(&dsys[i].c);
+        e.d = nonzero(&dsys[i].d);
+        e.r = nonzero(&dsys[i].r);
+    }
     let mut dc = [SMatrix::<f64, R, N>::zeros(); MAX_PARAMS];
     let mut dd = [SMatrix::<f64, R, M>::zeros(); MAX_PARAMS];
     let mut dr_mat = [SMatrix::<f64, R, R>::zeros(); MAX_PARAMS];
@@ -154,12 +186,23 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             let p_phit = p * phi_t;
             for i in 0..k {
                 let (dphi, dgamma, dlambda, dqd) = &st.d[i];
-                let mut dxi = dphi * x + st.phi * dx[i] + dgamma * u_prev;
-                if hold == Hold::Foh {
+                let e = enters[i];
+                let mut dxi = st.phi * dx[i];
+                let mut dpi = st.phi * dp[i] * phi_t;
+                if e.phi {
+                    dxi += dphi * x;
+                    let dphi_p_phit = dphi * p_phit;
+                    dpi += dphi_p_phit + dphi_p_phit.transpose();
+                }
+                if e.gamma {
+                    dxi += dgamma * u_prev;
+                }
+                if e.lambda && hold == Hold::Foh {
                     dxi += dlambda * du;
                 }
-                let dphi_p_phit = dphi * p_phit;
-                let mut dpi = st.phi * dp[i] * phi_t + dphi_p_phit + dphi_p_phit.transpose() + dqd;
+                if e.qd {
+                    dpi += dqd;
+                }
                 sym(&mut dpi);
                 dx[i] = dxi;
                 dp[i] = dpi;
@@ -190,9 +233,22 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
         let gain = pct * s_inv;
         let counts = step >= span.nll_from;
         for i in 0..k {
-            let dri = -(dc[i] * x) - c * dx[i] - dd[i] * u_next;
-            let dc_pct = dc[i] * pct;
-            let dsi = dc_pct + dc_pct.transpose() + c * dp[i] * c.transpose() + dr_mat[i];
+            let e = enters[i];
+            let mut dri = -(c * dx[i]);
+            let mut rhs = dp[i] * c.transpose();
+            let mut dsi = c * rhs;
+            if e.c {
+                dri -= dc[i] * x;
+                let dc_pct = dc[i] * pct;
+                dsi += dc_pct + dc_pct.transpose();
+                rhs += p * dc[i].transpose();
+            }
+            if e.d {
+                dri -= dd[i] * u_next;
+            }
+            if e.r {
+                dsi += dr_mat[i];
+            }
             if counts {
                 // tr(S⁻¹ ∂S) for symmetric S⁻¹ and ∂S: the sum of their elementwise product.
                 let tr = s_inv.component_mul(&dsi).sum();
@@ -200,7 +256,7 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
                 sens_r[i] = dri;
                 sens_s[i] = dsi;
             }
-            let rhs = dp[i] * c.transpose() + p * dc[i].transpose() - gain * dsi;
+            rhs -= gain * dsi;
             let dk = rhs * s_inv;
             dx[i] += dk * innov + gain * dri;
             // ∂K S Kᵀ = rhs S⁻¹ S Kᵀ = rhs Kᵀ.
