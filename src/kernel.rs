@@ -8,8 +8,8 @@
 use nalgebra::{DMatrix, SMatrix, SVector};
 
 use crate::discretize::{dt_key, Discrete, Hold};
-use crate::filter::{innovation_nll, FilterError};
-use crate::likelihood::{Span, WindowPrior};
+use crate::filter::{innovation_nll, FilterError, Gaussian};
+use crate::likelihood::{Span, Trace, WindowPrior};
 use crate::model::SystemMatrices;
 
 /// Most parameters the static kernel handles (more fall back to the heap path).
@@ -83,11 +83,51 @@ fn sym<const N: usize>(p: &mut SMatrix<f64, N, N>) {
     }
 }
 
-/// The sensitivity pass on stack matrices: NLL, gradient by p, optional Fisher information.
+/// Copies a stack matrix into a heap one, reusing its storage when the shape matches.
+fn store<const A: usize, const B: usize>(dst: &mut DMatrix<f64>, src: &SMatrix<f64, A, B>) {
+    if dst.shape() != (A, B) {
+        *dst = DMatrix::zeros(A, B);
+    }
+    dst.copy_from(src);
+}
+
+/// Writes sample `k`'s estimate into `out[k]`, growing `out` by at most one entry.
+fn store_gaussian<const N: usize>(
+    out: &mut Vec<Gaussian>,
+    k: usize,
+    x: &SVector<f64, N>,
+    p: &SMatrix<f64, N, N>,
+) {
+    if out.len() <= k {
+        out.push(Gaussian::new(
+            nalgebra::DVector::zeros(N),
+            DMatrix::zeros(N, N),
+        ));
+    }
+    let g = &mut out[k];
+    if g.x.len() != N {
+        g.x = nalgebra::DVector::zeros(N);
+    }
+    g.x.copy_from(x);
+    store(&mut g.p, p);
+}
+
+/// Records sample `k`'s Φ in the trace (growing it by at most one entry).
+fn store_phi<const N: usize>(out: &mut Vec<DMatrix<f64>>, k: usize, phi: &SMatrix<f64, N, N>) {
+    if out.len() <= k {
+        out.push(DMatrix::zeros(N, N));
+    }
+    store(&mut out[k], phi);
+}
+
+/// The sensitivity pass on stack matrices: NLL, gradient by p, optional Fisher information,
+/// and optionally the filter's trace (predicted and filtered estimates and Φ of every sample,
+/// written into `trace` reusing its storage).
 pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
     pass: &Pass<'_>,
     grad: &mut [f64],
     mut fisher: Option<&mut DMatrix<f64>>,
+    mut trace: Option<&mut Trace>,
 ) -> Result<f64, FilterError> {
     let Pass {
         sys,
@@ -213,6 +253,14 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             }
             p = st.phi * p_phit + st.qd;
             sym(&mut p);
+            if let Some(tr) = trace.as_deref_mut() {
+                store_phi(&mut tr.phi, step, &st.phi);
+            }
+        } else if let Some(tr) = trace.as_deref_mut() {
+            store_phi(&mut tr.phi, step, &SMatrix::<f64, N, N>::identity());
+        }
+        if let Some(tr) = trace.as_deref_mut() {
+            store_gaussian(&mut tr.predicted, step, &x, &p);
         }
         let y = SVector::<f64, R>::from_fn(|j, _| span.y[step * R + j]);
         let innov = y - c * x - dm * u_next;
@@ -289,6 +337,15 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
         let ikc = SMatrix::<f64, N, N>::identity() - gain * c;
         p = ikc * p * ikc.transpose() + gain * rm * gain.transpose();
         sym(&mut p);
+        if let Some(tr) = trace.as_deref_mut() {
+            store_gaussian(&mut tr.filtered, step, &x, &p);
+        }
+    }
+    if let Some(tr) = trace {
+        let len = span.len();
+        tr.predicted.truncate(len);
+        tr.filtered.truncate(len);
+        tr.phi.truncate(len);
     }
     Ok(nll)
 }
@@ -300,6 +357,7 @@ pub fn dispatch(
     pass: &Pass<'_>,
     grad: &mut [f64],
     fisher: Option<&mut DMatrix<f64>>,
+    trace: Option<&mut Trace>,
 ) -> Option<Result<f64, FilterError>> {
     if pass.dsys.len() > MAX_PARAMS {
         return None;
@@ -307,7 +365,7 @@ pub fn dispatch(
     macro_rules! sizes {
         ($(($n:literal, $m:literal, $r:literal)),*) => {
             match (n, m, r) {
-                $(($n, $m, $r) => Some(nll_grad_static::<$n, $m, $r>(pass, grad, fisher)),)*
+                $(($n, $m, $r) => Some(nll_grad_static::<$n, $m, $r>(pass, grad, fisher, trace)),)*
                 _ => None,
             }
         };

@@ -176,7 +176,7 @@ impl WindowLikelihood {
                 hold: self.hold,
             };
             if let Some(res) =
-                crate::kernel::dispatch((n, m, r), &pass, grad, fisher.as_deref_mut())
+                crate::kernel::dispatch((n, m, r), &pass, grad, fisher.as_deref_mut(), None)
             {
                 return res;
             }
@@ -346,8 +346,8 @@ impl WindowLikelihood {
         self.steps.clear();
         let m = model.m();
         let r = model.r();
-        if trace.is_none() && !self.heap_only {
-            // The value alone: the stack kernel with no parameter sensitivities.
+        if !self.heap_only {
+            // The value (and trace) alone: the stack kernel with no parameter sensitivities.
             if let Some((t, _)) = &prior.predict_from {
                 if let Some(&t0) = span.t.first() {
                     self.discrete(dt_key(t0 - t));
@@ -366,7 +366,13 @@ impl WindowLikelihood {
                 span,
                 hold: self.hold,
             };
-            if let Some(res) = crate::kernel::dispatch((model.n(), m, r), &pass, &mut [], None) {
+            if let Some(res) = crate::kernel::dispatch(
+                (model.n(), m, r),
+                &pass,
+                &mut [],
+                None,
+                trace.as_deref_mut(),
+            ) {
                 return res;
             }
         }

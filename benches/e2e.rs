@@ -1,0 +1,478 @@
+//! End-to-end benchmarks over Zenoh on loopback (issue 5, item 3). Not a criterion bench: each
+//! run starts the real daemon (`kfml serve`) as a child process and prints a table.
+//!
+//!     cargo build --release --workspace --bins       # sim-publisher is another crate
+//!     cargo bench --bench e2e -- latency [--seconds S]
+//!     cargo bench --bench e2e -- capacity [--streams 100,200,400,...] [--seconds S]
+//!
+//! `latency`: one stream of case a at 10 Hz published by this process; for every measurement,
+//! the time from its `put` to the receipt of its estimate, and the same minus the estimate's own
+//! `fit.micros` (the daemon's added latency).
+//!
+//! `capacity`: `sim-publisher --streams K --speed 1` (case a, K streams at 10 Hz each) against a
+//! fresh daemon, for each K of the list until one fails: lost or skipped estimates (from the
+//! daemon's per-stream status: accepted = estimates, no skipped fit), or a p99 latency above
+//! 20 ms. Latency is sampled on the streams `robot-1…` (`robot-1$*`): from the receipt of the
+//! measurement to the receipt of its estimate, both seen by this process. Prints the daemon's
+//! CPU share and peak RSS (VmHWM) and the publisher's CPU share.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use kfml::model::Model;
+use kfml::sim::{simulate, Scenario};
+use kfml::wire::MeasurementSample;
+use kfml::zenoh_args::{free_local_port, ZenohArgs};
+use zenoh::bytes::Encoding;
+use zenoh::qos::CongestionControl;
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+fn kfml_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_kfml"))
+}
+
+/// Starts `kfml serve` with the shipped config on its own port.
+fn spawn_daemon(port: u16, max_streams: usize) -> Child {
+    Command::new(kfml_bin())
+        .args(["serve", "-c"])
+        .arg(repo("config/kfml.json"))
+        .args([
+            "-l",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--no-multicast-scouting",
+        ])
+        .args(["--max-streams", &max_streams.to_string()])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn kfml serve")
+}
+
+/// CPU seconds (user + system) of a process so far, from /proc (USER_HZ = 100).
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    // Fields after the parenthesised command: state is field 3, utime 14, stime 15.
+    let rest = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (tick(11) + tick(12)) / 100.0
+}
+
+/// Peak resident set (VmHWM) of a process, MB.
+fn peak_rss_mb(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<f64>().ok())
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(f64::NAN)
+}
+
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+fn summary(name: &str, mut v: Vec<f64>) -> String {
+    v.sort_by(f64::total_cmp);
+    format!(
+        "{name}: n {} p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+        v.len(),
+        quantile(&v, 0.5),
+        quantile(&v, 0.99),
+        v.last().copied().unwrap_or(f64::NAN)
+    )
+}
+
+/// Case a with the duration set to `seconds`, written next to the target dir.
+fn scenario_file(seconds: f64) -> PathBuf {
+    let text = std::fs::read_to_string(repo("config/scenarios/case-a.json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["duration"] = serde_json::json!(seconds);
+    v["model"] = serde_json::json!(repo("config/models/robot-joint.json"));
+    let dir = std::env::temp_dir().join(format!("kfml-e2e-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("case-a.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    path
+}
+
+/// Fields of an estimate this bench needs, parsed without the rest.
+#[derive(serde::Deserialize)]
+struct EstimateHead {
+    stream: String,
+    t: f64,
+    seq: u64,
+    fit: Option<FitHead>,
+}
+
+#[derive(serde::Deserialize)]
+struct FitHead {
+    micros: u64,
+    #[serde(default)]
+    skipped: bool,
+}
+
+/// A loopback peer connected to the daemon on `port`, listening on `listen` if given (peers do
+/// not forward for each other: a publisher must reach this session directly to be observed).
+async fn open(port: u16, listen: Option<u16>) -> zenoh::Session {
+    let cfg = ZenohArgs::loopback(listen, Some(port)).to_config().unwrap();
+    zenoh::open(cfg).await.expect("open zenoh session")
+}
+
+/// Waits until the daemon answers `get <prefix>/*/status` (no stream yet: no reply, but the
+/// query completes once the session is connected).
+async fn wait_connected(session: &zenoh::Session) {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let info = session.info();
+        if info.peers_zid().await.count() > 0 {
+            return;
+        }
+        assert!(Instant::now() < deadline, "daemon not reachable");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn latency(seconds: f64) {
+    let port = free_local_port().unwrap();
+    let mut daemon = spawn_daemon(port, 16);
+    let session = open(port, None).await;
+    wait_connected(&session).await;
+    let model = Model::from_json(
+        &std::fs::read_to_string(repo("config/models/robot-joint.json")).unwrap(),
+        "robot-joint.json",
+    )
+    .unwrap();
+    let scen_path = scenario_file(seconds);
+    let scenario =
+        Scenario::from_json(&std::fs::read_to_string(&scen_path).unwrap(), "case-a").unwrap();
+    let data = simulate(&model, &scenario, 1).unwrap();
+    let n = data.len();
+    // seq → (receipt, fit.micros of a fit that ran).
+    type Received = HashMap<u64, (Instant, Option<u64>)>;
+    let got: Arc<Mutex<Received>> = Arc::default();
+    let sink = got.clone();
+    let _sub = session
+        .declare_subscriber("kfml/lat/estimate")
+        .callback(move |s| {
+            let now = Instant::now();
+            if let Ok(e) = serde_json::from_slice::<EstimateHead>(&s.payload().to_bytes()) {
+                let micros = e.fit.as_ref().filter(|f| !f.skipped).map(|f| f.micros);
+                sink.lock().unwrap().insert(e.seq, (now, micros));
+            }
+        })
+        .await
+        .unwrap();
+    let publisher = session
+        .declare_publisher("kfml/lat/measurement")
+        .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
+        .await
+        .unwrap();
+    // Let the subscriptions propagate both ways before the first sample.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (m, r) = (model.m(), model.r());
+    let mut put_at = Vec::with_capacity(n);
+    let start = Instant::now();
+    for k in 0..n {
+        let due = start + Duration::from_secs_f64(data.t[k] - data.t[0]);
+        tokio::time::sleep_until(due.into()).await;
+        let sample = MeasurementSample {
+            t: data.t[k],
+            y: data.y[k * r..(k + 1) * r].to_vec(),
+            u: Some(data.u[k * m..(k + 1) * m].to_vec()),
+        };
+        let payload = serde_json::to_vec(&sample).unwrap();
+        put_at.push(Instant::now());
+        publisher.put(payload).await.unwrap();
+    }
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let got = got.lock().unwrap();
+    let mut total = Vec::new();
+    let mut added = Vec::new();
+    let mut fit = Vec::new();
+    for (k, put) in put_at.iter().enumerate() {
+        if let Some((at, micros)) = got.get(&(k as u64)) {
+            let ms = at.duration_since(*put).as_secs_f64() * 1e3;
+            total.push(ms);
+            let f = micros.unwrap_or(0) as f64 / 1e3;
+            added.push(ms - f);
+            if micros.is_some() {
+                fit.push(f);
+            }
+        }
+    }
+    println!(
+        "latency: 1 stream at 10 Hz, {n} measurements put, {} estimates received",
+        got.len()
+    );
+    println!("  {}", summary("put → estimate", total));
+    println!("  {}", summary("added (minus fit.micros)", added));
+    println!("  {}", summary("fit.micros", fit));
+    let _ = daemon.kill();
+    let _ = daemon.wait();
+}
+
+/// Outcome of one capacity run.
+struct Round {
+    streams: usize,
+    published: u64,
+    accepted: u64,
+    estimates: u64,
+    skipped: u64,
+    p50: f64,
+    p99: f64,
+    max: f64,
+    daemon_cpu: f64,
+    publisher_cpu: f64,
+    rss_mb: f64,
+}
+
+impl Round {
+    fn held(&self) -> bool {
+        self.published == self.accepted
+            && self.accepted == self.estimates
+            && self.skipped == 0
+            && self.p99 <= 20.0
+    }
+}
+
+async fn capacity_round(k: usize, seconds: f64, scen: &Path) -> Round {
+    let port = free_local_port().unwrap();
+    let mut daemon = spawn_daemon(port, k + 16);
+    let own = free_local_port().unwrap();
+    let session = open(port, Some(own)).await;
+    wait_connected(&session).await;
+    type Seen = HashMap<(String, u64), Instant>;
+    let meas: Arc<Mutex<Seen>> = Arc::default();
+    let est: Arc<Mutex<Seen>> = Arc::default();
+    let m2 = meas.clone();
+    let _subm = session
+        .declare_subscriber("kfml/robot-1$*/measurement")
+        .callback(move |s| {
+            let now = Instant::now();
+            let stream = s
+                .key_expr()
+                .as_str()
+                .split('/')
+                .nth(1)
+                .unwrap_or("")
+                .to_string();
+            if let Ok(v) = serde_json::from_slice::<MeasurementSample>(&s.payload().to_bytes()) {
+                m2.lock().unwrap().insert((stream, v.t.to_bits()), now);
+            }
+        })
+        .await
+        .unwrap();
+    let e2 = est.clone();
+    let _sube = session
+        .declare_subscriber("kfml/robot-1$*/estimate")
+        .callback(move |s| {
+            let now = Instant::now();
+            if let Ok(e) = serde_json::from_slice::<EstimateHead>(&s.payload().to_bytes()) {
+                e2.lock().unwrap().insert((e.stream, e.t.to_bits()), now);
+            }
+        })
+        .await
+        .unwrap();
+    let sim = kfml_bin().with_file_name(format!("sim-publisher{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        sim.exists(),
+        "{} missing: run `cargo build --release --workspace --bins` first",
+        sim.display()
+    );
+    let cpu0 = cpu_seconds(daemon.id());
+    let started = Instant::now();
+    let mut publisher = Command::new(&sim)
+        .arg("--scenario")
+        .arg(scen)
+        .args(["--streams", &k.to_string(), "--speed", "1", "--no-truth"])
+        .args(["-e", &format!("tcp/127.0.0.1:{port}")])
+        .args([
+            "-e",
+            &format!("tcp/127.0.0.1:{own}"),
+            "--no-multicast-scouting",
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn sim-publisher");
+    let pub_pid = publisher.id();
+    // Sample the publisher's CPU just before it exits.
+    let mut publisher_cpu = 0.0;
+    loop {
+        if let Some(_st) = publisher.try_wait().unwrap() {
+            break;
+        }
+        publisher_cpu = cpu_seconds(pub_pid);
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    // Let the daemon drain, then read every stream's status.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let wall = started.elapsed().as_secs_f64();
+    let daemon_cpu = (cpu_seconds(daemon.id()) - cpu0) / wall;
+    let rss_mb = peak_rss_mb(daemon.id());
+    let (mut accepted, mut estimates, mut skipped) = (0, 0, 0);
+    let replies = session
+        .get("kfml/*/status")
+        .timeout(Duration::from_secs(10))
+        .await
+        .unwrap();
+    let mut streams_seen = 0;
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(s) = reply.result() {
+            let v: serde_json::Value = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
+            let c = &v["counts"];
+            accepted += c["accepted"].as_u64().unwrap_or(0);
+            estimates += c["estimates"].as_u64().unwrap_or(0);
+            skipped += c["skipped_fits"].as_u64().unwrap_or(0);
+            streams_seen += 1;
+        }
+    }
+    let samples_per_stream = (seconds * 10.0).round() as u64 + 1;
+    let published = samples_per_stream * k as u64;
+    assert_eq!(streams_seen, k, "status replies");
+    let meas = meas.lock().unwrap();
+    let est = est.lock().unwrap();
+    let mut lat: Vec<f64> = meas
+        .iter()
+        .filter_map(|(key, m)| {
+            est.get(key)
+                .map(|e| e.duration_since(*m).as_secs_f64() * 1e3)
+        })
+        .collect();
+    lat.sort_by(f64::total_cmp);
+    if lat.is_empty() {
+        eprintln!(
+            "no latency sample: {} measurements and {} estimates seen on robot-1$*",
+            meas.len(),
+            est.len()
+        );
+    }
+    let _ = daemon.kill();
+    let _ = daemon.wait();
+    Round {
+        streams: k,
+        published,
+        accepted,
+        estimates,
+        skipped,
+        p50: quantile(&lat, 0.5),
+        p99: quantile(&lat, 0.99),
+        max: lat.last().copied().unwrap_or(f64::NAN),
+        daemon_cpu,
+        publisher_cpu: publisher_cpu / wall,
+        rss_mb,
+    }
+}
+
+async fn capacity(ks: &[usize], seconds: f64) {
+    let scen = scenario_file(seconds);
+    println!(
+        "capacity: case a, {seconds} s per stream at 10 Hz; held = nothing lost or skipped and p99 ≤ 20 ms"
+    );
+    println!(
+        "{:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9} {:>8}  held",
+        "streams",
+        "published",
+        "accepted",
+        "estimates",
+        "skipped",
+        "p50 ms",
+        "p99 ms",
+        "max ms",
+        "daemon",
+        "publisher",
+        "RSS MB"
+    );
+    let mut best = None;
+    for &k in ks {
+        let r = capacity_round(k, seconds, &scen).await;
+        println!(
+            "{:>7} {:>9} {:>9} {:>9} {:>8} {:>8.2} {:>8.2} {:>8.2} {:>8.0}% {:>8.0}% {:>8.1}  {}",
+            r.streams,
+            r.published,
+            r.accepted,
+            r.estimates,
+            r.skipped,
+            r.p50,
+            r.p99,
+            r.max,
+            r.daemon_cpu * 100.0,
+            r.publisher_cpu * 100.0,
+            r.rss_mb,
+            if r.held() { "yes" } else { "no" }
+        );
+        if !r.held() {
+            break;
+        }
+        best = Some(k);
+    }
+    match best {
+        Some(k) => println!("largest K that held: {k}"),
+        None => println!("no K of the list held"),
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
+    let flag = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
+    let seconds: Option<f64> = flag("--seconds").map(|s| s.parse().expect("--seconds S"));
+    let ks: Vec<usize> = flag("--streams")
+        .map(|s| {
+            s.split(',')
+                .map(|k| k.parse().expect("--streams K,K,..."))
+                .collect()
+        })
+        .unwrap_or_else(|| vec![100, 200, 400, 600, 800, 1000, 1200, 1500, 2000]);
+    // The benchmark's name: the first argument that is neither a flag nor a flag's value.
+    let mut what = None;
+    let mut i = 0;
+    while i < args.len() {
+        if args[i] == "--seconds" || args[i] == "--streams" {
+            i += 2;
+            continue;
+        }
+        if !args[i].starts_with("--") && what.is_none() {
+            what = Some(&args[i]);
+        }
+        i += 1;
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        match what.map(String::as_str) {
+            Some("latency") => latency(seconds.unwrap_or(31.4)).await,
+            Some("capacity") => capacity(&ks, seconds.unwrap_or(15.0)).await,
+            None => {
+                latency(seconds.unwrap_or(31.4)).await;
+                capacity(&ks, seconds.unwrap_or(15.0)).await;
+            }
+            Some(other) => panic!("unknown benchmark {other}: latency or capacity"),
+        }
+    });
+}
