@@ -4,34 +4,73 @@
 //! Lₖ = Pₖ Φₖ₊₁ᵀ (P⁻ₖ₊₁)⁻¹, x̂ₖ|M = x̂ₖ + Lₖ (x̂ₖ₊₁|M − x̂⁻ₖ₊₁),
 //! Pₖ|M = Pₖ + Lₖ (Pₖ₊₁|M − P⁻ₖ₊₁) Lₖᵀ, backwards from the newest sample M.
 
-use crate::filter::{symmetrise, Gaussian};
+use nalgebra::allocator::Allocator;
+use nalgebra::{Const, DMatrix, DVector, DefaultAllocator, Dim, Dyn, OMatrix, OVector};
+
+use crate::filter::Gaussian;
 use crate::likelihood::Trace;
 
 /// Smoothed estimates of the trace's samples `from..` (all of them for `from = 0`).
 ///
 /// P⁻ is factored by Cholesky; where it is not positive definite the smoother falls back to
-/// the filtered estimate at that sample (and so on backwards from it).
+/// the filtered estimate at that sample (and so on backwards from it). The recursion is written
+/// once over nalgebra's dimension types: on stack matrices for small state dimensions, on heap
+/// matrices otherwise.
 pub fn rts(trace: &Trace, from: usize) -> Vec<Gaussian> {
+    let n = trace.filtered.first().map_or(0, |g| g.x.len());
+    match n {
+        1 => rts_in(trace, from, Const::<1>),
+        2 => rts_in(trace, from, Const::<2>),
+        3 => rts_in(trace, from, Const::<3>),
+        4 => rts_in(trace, from, Const::<4>),
+        5 => rts_in(trace, from, Const::<5>),
+        6 => rts_in(trace, from, Const::<6>),
+        _ => rts_in(trace, from, Dyn(n)),
+    }
+}
+
+fn rts_in<D: Dim>(trace: &Trace, from: usize, n: D) -> Vec<Gaussian>
+where
+    DefaultAllocator: Allocator<D, D> + Allocator<D>,
+{
     let len = trace.filtered.len();
     if len == 0 || from >= len {
         return vec![];
     }
+    let mat = |m: &DMatrix<f64>| OMatrix::<f64, D, D>::from_fn_generic(n, n, |i, j| m[(i, j)]);
+    let vec = |v: &DVector<f64>| OVector::<f64, D>::from_fn_generic(n, Const::<1>, |i, _| v[i]);
+    // Backwards from the newest sample, whose smoothed estimate is the filtered one.
+    let last = &trace.filtered[len - 1];
+    let (mut xs, mut ps) = (vec(&last.x), mat(&last.p));
     let mut out: Vec<Gaussian> = trace.filtered[from..].to_vec();
     for k in (from..len - 1).rev() {
         let i = k - from;
         let filt = &trace.filtered[k];
         let pred = &trace.predicted[k + 1];
-        let phi = &trace.phi[k + 1];
+        let (fx, fp) = (vec(&filt.x), mat(&filt.p));
         // Lᵀ = (P⁻ₖ₊₁)⁻¹ Φ Pₖ, P⁻ symmetric.
-        let Some(chol) = pred.p.clone().cholesky() else {
+        let Some(chol) = mat(&pred.p).cholesky() else {
+            // No gain at this sample: the filtered estimate stands (and seeds the next one).
+            xs = fx;
+            ps = fp;
             continue;
         };
-        let l = chol.solve(&(phi * &filt.p)).transpose();
-        let next = &out[i + 1];
-        let x = &filt.x + &l * (&next.x - &pred.x);
-        let mut p = &filt.p + &l * (&next.p - &pred.p) * l.transpose();
-        symmetrise(&mut p);
-        out[i] = Gaussian::new(x, p);
+        let l = chol.solve(&(mat(&trace.phi[k + 1]) * &fp)).transpose();
+        let x = &fx + &l * (&xs - vec(&pred.x));
+        let mut p = &fp + &l * (&ps - mat(&pred.p)) * l.transpose();
+        let nn = p.nrows();
+        for a in 0..nn {
+            for b in 0..a {
+                let v = 0.5 * (p[(a, b)] + p[(b, a)]);
+                p[(a, b)] = v;
+                p[(b, a)] = v;
+            }
+        }
+        let g = &mut out[i];
+        g.x.iter_mut().zip(x.iter()).for_each(|(d, s)| *d = *s);
+        g.p.iter_mut().zip(p.iter()).for_each(|(d, s)| *d = *s);
+        xs = x;
+        ps = p;
     }
     out
 }
