@@ -123,6 +123,7 @@ fn store_phi<const N: usize>(out: &mut Vec<DMatrix<f64>>, k: usize, phi: &SMatri
 /// The sensitivity pass on stack matrices: NLL, gradient by p, optional Fisher information,
 /// and optionally the filter's trace (predicted and filtered estimates and Φ of every sample,
 /// written into `trace` reusing its storage).
+#[inline(always)]
 pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
     pass: &Pass<'_>,
     grad: &mut [f64],
@@ -350,6 +351,35 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
     Ok(nll)
 }
 
+/// [`nll_grad_static`] compiled for AVX2 (4 doubles per instruction in the small products);
+/// chosen at run time where the CPU has it. Same operations in the same order (no fused
+/// multiply-add), so the same numbers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn nll_grad_avx2<const N: usize, const M: usize, const R: usize>(
+    pass: &Pass<'_>,
+    grad: &mut [f64],
+    fisher: Option<&mut DMatrix<f64>>,
+    trace: Option<&mut Trace>,
+) -> Result<f64, FilterError> {
+    nll_grad_static::<N, M, R>(pass, grad, fisher, trace)
+}
+
+/// [`nll_grad_static`] in the best variant the CPU runs.
+fn nll_grad_best<const N: usize, const M: usize, const R: usize>(
+    pass: &Pass<'_>,
+    grad: &mut [f64],
+    fisher: Option<&mut DMatrix<f64>>,
+    trace: Option<&mut Trace>,
+) -> Result<f64, FilterError> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, the only requirement of the variant.
+        return unsafe { nll_grad_avx2::<N, M, R>(pass, grad, fisher, trace) };
+    }
+    nll_grad_static::<N, M, R>(pass, grad, fisher, trace)
+}
+
 /// Runs the static kernel when the model's (n, m, r) is one of the compiled sizes and it has at
 /// most [`MAX_PARAMS`] parameters; `None` otherwise (the caller then uses the heap path).
 pub fn dispatch(
@@ -365,7 +395,7 @@ pub fn dispatch(
     macro_rules! sizes {
         ($(($n:literal, $m:literal, $r:literal)),*) => {
             match (n, m, r) {
-                $(($n, $m, $r) => Some(nll_grad_static::<$n, $m, $r>(pass, grad, fisher, trace)),)*
+                $(($n, $m, $r) => Some(nll_grad_best::<$n, $m, $r>(pass, grad, fisher, trace)),)*
                 _ => None,
             }
         };
