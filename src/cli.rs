@@ -45,6 +45,9 @@ pub struct EstimatorArgs {
     /// Input hold between samples: `zoh` (the paper) or `foh` (linear).
     #[arg(long)]
     pub hold: Option<crate::discretize::Hold>,
+    /// A time gap longer than this many median sampling intervals resets the window (0 = never).
+    #[arg(long)]
+    pub max_gap: Option<f64>,
 }
 
 impl EstimatorArgs {
@@ -64,6 +67,7 @@ impl EstimatorArgs {
             tol_grad: None,
             smooth: self.no_smooth.then_some(false),
             hold: self.hold,
+            max_gap: self.max_gap,
         }
     }
 

@@ -27,7 +27,9 @@
 //!   - `detect` (`threshold` | `wald` | `lrt`, default `lrt`), `threshold` (default 0.10),
 //!     `alpha` (default 0.001), `alpha_name` (default 0.01), `persistence` (default 1);
 //!   - `max_iters` (default 100), `tol_grad` (default 1e-5), `smooth` (default true),
-//!     `hold` (`zoh` | `foh`, default `zoh`).
+//!     `hold` (`zoh` | `foh`, default `zoh`);
+//!   - `max_gap` — a time gap longer than this many median sampling intervals resets the
+//!     window (default 50; 0 = never).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -100,6 +102,8 @@ pub struct EstimatorSettings {
     pub smooth: Option<bool>,
     /// Input hold between samples.
     pub hold: Option<Hold>,
+    /// Gap (in median sampling intervals) that resets the window; 0 = never.
+    pub max_gap: Option<f64>,
 }
 
 impl EstimatorSettings {
@@ -144,6 +148,9 @@ impl EstimatorSettings {
         }
         if let Some(v) = self.hold {
             base.hold = v;
+        }
+        if let Some(v) = self.max_gap {
+            base.max_gap = v;
         }
         base
     }
@@ -356,6 +363,7 @@ impl ServeConfig {
                 "estimator.alpha_name" => e.alpha_name.is_some(),
                 "estimator.persistence" => e.persistence.is_some(),
                 "estimator.max_iters" => e.max_iters.is_some(),
+                "estimator.max_gap" => e.max_gap.is_some(),
                 _ => false,
             };
             let flag = format!(
@@ -417,6 +425,12 @@ impl ServeConfig {
         }
         if d.persistence == 0 {
             fail("estimator.persistence", "must be at least 1".into())?;
+        }
+        if !(e.max_gap.is_finite() && e.max_gap >= 0.0) {
+            fail(
+                "estimator.max_gap",
+                format!("{} must be a number ≥ 0 (0 = never reset)", e.max_gap),
+            )?;
         }
         if e.fit.max_iters == 0 {
             fail("estimator.max_iters", "must be at least 1".into())?;

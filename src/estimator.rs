@@ -80,7 +80,13 @@ pub struct EstimatorConfig {
     pub smooth: bool,
     /// How the input moves between samples.
     pub hold: Hold,
+    /// A time gap longer than this many median sampling intervals (of the samples in the
+    /// buffer) resets the window: fits resume once N samples after the gap are in; 0 = never.
+    pub max_gap: f64,
 }
+
+/// Default [`EstimatorConfig::max_gap`]: 50 median sampling intervals (5 s at dt = 0.1 s).
+pub const DEFAULT_MAX_GAP: f64 = 50.0;
 
 impl Default for EstimatorConfig {
     fn default() -> Self {
@@ -93,6 +99,7 @@ impl Default for EstimatorConfig {
             detect: DetectConfig::default(),
             smooth: true,
             hold: Hold::Zoh,
+            max_gap: DEFAULT_MAX_GAP,
         }
     }
 }
@@ -236,6 +243,13 @@ pub struct Estimator {
     window: WindowSpan,
     trace: Trace,
     failed_fits: u64,
+    /// `seq` of the first sample of the current segment (0, or the first after a reset).
+    segment_start: u64,
+    /// The running filter's predicted state at the segment's first sample (after a reset).
+    segment_prior: Option<Gaussian>,
+    window_resets: u64,
+    /// Scratch for the median sampling interval.
+    dts: Vec<f64>,
 }
 
 /// The filter over the whole stream, with the latest estimate.
@@ -277,6 +291,10 @@ impl Estimator {
             window: WindowSpan::default(),
             trace: Trace::default(),
             failed_fits: 0,
+            segment_start: 0,
+            segment_prior: None,
+            window_resets: 0,
+            dts: Vec::new(),
             model,
             cfg,
         }
@@ -308,6 +326,11 @@ impl Estimator {
     /// Number of fits that failed (the last good estimate was kept).
     pub fn failed_fits(&self) -> u64 {
         self.failed_fits
+    }
+    /// Number of window resets: time gaps longer than `max_gap`, and restarts of the running
+    /// filter from the model's (x0, P0) after its prediction became non-finite.
+    pub fn window_resets(&self) -> u64 {
+        self.window_resets
     }
     /// The current estimate p̂.
     pub fn estimate(&self) -> &[f64] {
@@ -341,6 +364,9 @@ impl Estimator {
         fit: bool,
     ) -> Result<Estimate, SampleError> {
         self.check(t, u, y)?;
+        if self.is_long_gap(t) {
+            self.start_segment();
+        }
         let n_win = self.cfg.window;
         let capacity = n_win + self.cfg.lead_in_len() + 1;
         let placeholder = Gaussian::new(self.model.x0.clone(), self.model.p0.clone());
@@ -356,11 +382,20 @@ impl Estimator {
         let seq = self.seq;
         self.seq += 1;
 
-        let full = seq + 1 >= n_win as u64;
+        let full = seq + 1 >= self.segment_start + n_win as u64;
         let mut fit_info = None;
         let mut window_state: Option<(Gaussian, Option<Smoothed>)> = None;
         if full && fit {
-            let result = self.fit();
+            let mut result = self.fit();
+            if result.converged {
+                if let Some(name) = self.at_domain_edge(&result.p) {
+                    result.converged = false;
+                    result.error = Some(format!(
+                        "diverged: {name} reached the edge of its domain ({:?})",
+                        result.p
+                    ));
+                }
+            }
             // Only a converged fit replaces the estimate; otherwise the last good one stays.
             let accepted = result.converged;
             if accepted {
@@ -414,7 +449,8 @@ impl Estimator {
 
         let running = self.advance_running_filter();
         let (state, smoothed) = window_state.unwrap_or((running, None));
-        let win_len = self.buffer.len().min(n_win);
+        let in_segment = (self.seq - self.segment_start) as usize;
+        let win_len = self.buffer.len().min(n_win).min(in_segment);
         let t_start = self.buffer[self.buffer.len() - win_len].t;
         let names = self.model.parameter_names();
         Ok(Estimate {
@@ -476,6 +512,45 @@ impl Estimator {
         &self.fault
     }
 
+    /// Whether a sample at `t` comes after a gap longer than `max_gap` median intervals.
+    fn is_long_gap(&mut self, t: f64) -> bool {
+        let (Some(last), true) = (self.last_t(), self.cfg.max_gap > 0.0) else {
+            return false;
+        };
+        self.dts.clear();
+        let mut prev = None;
+        for s in &self.buffer {
+            if let Some(p) = prev {
+                self.dts.push(s.t - p);
+            }
+            prev = Some(s.t);
+        }
+        if self.dts.is_empty() {
+            return false;
+        }
+        let mid = self.dts.len() / 2;
+        let (_, median, _) = self.dts.select_nth_unstable_by(mid, f64::total_cmp);
+        t - last > self.cfg.max_gap * *median
+    }
+
+    /// Starts a new segment at the sample about to be accepted: the window restarts empty.
+    fn start_segment(&mut self) {
+        self.segment_start = self.seq;
+        self.segment_prior = None;
+        self.window_resets += 1;
+    }
+
+    /// The name of the first parameter of `p` not strictly inside its domain (an optimiser
+    /// that ran off to a bound, e.g. a positive parameter at 0).
+    fn at_domain_edge(&self, p: &[f64]) -> Option<&str> {
+        self.model
+            .parameters
+            .iter()
+            .zip(p)
+            .find(|(par, v)| !par.domain.contains(**v))
+            .map(|(par, _)| par.name.as_str())
+    }
+
     /// Copies the filter span (lead-in + window) into the window buffers and builds the prior.
     fn prepare(&mut self) {
         let n_win = self.cfg.window;
@@ -483,7 +558,8 @@ impl Estimator {
         // The newest sample is in the buffer but the running filter has not reached it yet:
         // slots [0, len−1) carry filtered estimates.
         let lead = self.cfg.lead_in_len();
-        let total_seen = self.seq as usize; // samples accepted including the newest
+        // Samples of the current segment, the newest included.
+        let total_seen = (self.seq - self.segment_start) as usize;
         let span_len = (n_win + lead).min(total_seen).min(len);
         let start = len - span_len;
         let w = &mut self.window;
@@ -496,10 +572,23 @@ impl Estimator {
             w.y.extend_from_slice(&s.y);
         }
         w.nll_from = span_len - n_win.min(span_len);
-        // The span starts at the stream's first sample when nothing was dropped before it.
-        let at_stream_start = total_seen == span_len;
-        w.prior = Some(if at_stream_start {
-            WindowPrior::initial(&self.model)
+        // The span starts at the segment's first sample when nothing was dropped before it:
+        // the stream's (x0, P0), or after a reset the running filter's prediction there.
+        let at_segment_start = total_seen == span_len;
+        w.prior = Some(if at_segment_start {
+            match &self.segment_prior {
+                Some(g) if self.segment_start > 0 => {
+                    let mut state = g.clone();
+                    if self.cfg.prior == PriorMode::Refilter {
+                        state.p *= self.cfg.inflate;
+                    }
+                    WindowPrior {
+                        state,
+                        predict_from: None,
+                    }
+                }
+                _ => WindowPrior::initial(&self.model),
+            }
         } else {
             let before = &self.buffer[start - 1];
             let mut state = before.filtered.clone();
@@ -516,6 +605,22 @@ impl Estimator {
     /// Fits the newest window from the current estimate (warm start).
     fn fit(&mut self) -> FitResult {
         self.prepare();
+        if let Some(name) = self.frozen_output() {
+            let k = self.p_hat.len();
+            return FitResult {
+                p: self.p_hat.clone(),
+                nll: f64::NAN,
+                iterations: 0,
+                evaluations: 0,
+                converged: false,
+                micros: 0,
+                std: vec![None; k],
+                inv_hessian_z: None,
+                error: Some(format!(
+                    "output {name} is constant over the window (frozen sensor): not fitted"
+                )),
+            };
+        }
         let w = &self.window;
         let prior = w.prior.as_ref().expect("prepared just now");
         fit_window(
@@ -527,6 +632,19 @@ impl Estimator {
             self.inv_hessian_z.as_deref(),
             &self.cfg.fit,
         )
+    }
+
+    /// The first output whose N window values are all identical (a frozen sensor), N ≥ 2.
+    fn frozen_output(&self) -> Option<&str> {
+        let w = &self.window;
+        let r = self.model.r();
+        let ys = &w.y[w.nll_from * r..];
+        if r == 0 || ys.len() < 2 * r {
+            return None;
+        }
+        (0..r)
+            .find(|&j| ys.iter().skip(j).step_by(r).all(|&v| v == ys[j]))
+            .map(|j| self.model.outputs[j].as_str())
     }
 
     /// Expected (Fisher) information at `p` of the window of the last fit, with the same window
@@ -607,6 +725,19 @@ impl Estimator {
             );
             g
         };
+        let finite = |g: &Gaussian| g.x.iter().chain(g.p.iter()).all(|v| v.is_finite());
+        if !finite(&state) {
+            // A gap too long for the discretisation (or a diverged state): restart from the
+            // model's prior, with a new segment starting here.
+            state = Gaussian::new(self.model.x0.clone(), self.model.p0.clone());
+            if self.segment_start + 1 != self.seq {
+                self.segment_start = self.seq - 1;
+                self.window_resets += 1;
+            }
+        }
+        if self.segment_start + 1 == self.seq && self.segment_start > 0 {
+            self.segment_prior = Some(state.clone());
+        }
         let newest = &self.buffer[len - 1];
         let predicted = state.clone();
         if filter::update(&mut state, &rf.sys, &newest.y, &newest.u).is_err() {

@@ -43,6 +43,9 @@ pub struct Counts {
     pub skipped_fits: u64,
     /// Fits that failed or did not converge (the last good estimate was kept).
     pub failed_fits: u64,
+    /// Window resets: time gaps over `max_gap`, running-filter restarts (estimator).
+    #[serde(default)]
+    pub window_resets: u64,
     /// Mean wall time of a fit, microseconds (null before the first).
     pub mean_fit_micros: Option<f64>,
     /// Fault events published.
@@ -97,6 +100,7 @@ pub(crate) struct Stats {
     pub fits: u64,
     pub skipped_fits: u64,
     pub failed_fits: u64,
+    pub window_resets: u64,
     pub fit_micros: u64,
     pub fault_events: u64,
     pub publish_errors: u64,
@@ -175,6 +179,7 @@ impl StreamShared {
                 fits: s.fits,
                 skipped_fits: s.skipped_fits,
                 failed_fits: s.failed_fits,
+                window_resets: s.window_resets,
                 mean_fit_micros: (s.fits > 0).then(|| s.fit_micros as f64 / s.fits as f64),
                 fault_events: s.fault_events,
                 publish_errors: s.publish_errors,
@@ -205,6 +210,7 @@ impl StreamShared {
         for (i, job) in jobs.into_iter().enumerate() {
             let fit = i + 1 == n;
             let failed_before = engine.estimator.failed_fits();
+            let resets_before = engine.estimator.window_resets();
             let result = engine.estimator.step(job.t, &job.u, &job.y, fit);
             let mut estimate = match result {
                 Ok(e) => e,
@@ -249,6 +255,7 @@ impl StreamShared {
                 }
             }
             s.failed_fits += engine.estimator.failed_fits() - failed_before;
+            s.window_resets += engine.estimator.window_resets() - resets_before;
             s.fault_events += fault_event.is_some() as u64;
             s.last_estimate = Some(estimate);
         }
