@@ -379,18 +379,23 @@ struct Receiver {
     ready: Vec<Ready>,
 }
 
+/// The stream id in `key` (`<prefix>/<stream>/<suffix>`), or why it is not valid (`bad_key`).
+pub fn stream_id<'k>(prefix: &str, key: &'k str) -> Result<&'k str, String> {
+    let rest = key
+        .strip_prefix(prefix)
+        .and_then(|r| r.strip_prefix('/'))
+        .ok_or_else(|| format!("key {key:?} is not under the prefix"))?;
+    let (id, _suffix) = rest
+        .rsplit_once('/')
+        .ok_or_else(|| format!("key {key:?} has no stream chunk"))?;
+    validate_chunk(id).map_err(|r| format!("key {key:?}: {r}"))?;
+    Ok(id)
+}
+
 impl Receiver {
-    /// The stream id in `key` (`<prefix>/<stream>/<suffix>`), or why it is not valid.
+    /// The stream id in `key`, see [`stream_id`].
     fn stream_id<'k>(&self, key: &'k str) -> Result<&'k str, String> {
-        let rest = key
-            .strip_prefix(self.registry.prefix.as_str())
-            .and_then(|r| r.strip_prefix('/'))
-            .ok_or_else(|| format!("key {key:?} is not under the prefix"))?;
-        let (id, _suffix) = rest
-            .rsplit_once('/')
-            .ok_or_else(|| format!("key {key:?} has no stream chunk"))?;
-        validate_chunk(id).map_err(|r| format!("key {key:?}: {r}"))?;
-        Ok(id)
+        stream_id(&self.registry.prefix, key)
     }
 
     fn handle(&mut self, kind: Kind, sample: &Sample, now: Instant) {
