@@ -553,6 +553,18 @@ mod tests {
     }
 
     #[test]
+    fn max_gap_from_the_file_and_the_flag() {
+        let cfg = repo("config/kfml.json");
+        let c = ServeConfig::from_args(&args(&["-c", &cfg])).unwrap();
+        assert_eq!(c.estimator.max_gap, 50.0);
+        let c = ServeConfig::from_args(&args(&["-c", &cfg, "--max-gap", "0"])).unwrap();
+        assert_eq!(c.estimator.max_gap, 0.0);
+        let e = ServeConfig::from_args(&args(&["-c", &cfg, "--max-gap=-1"])).unwrap_err();
+        let msg = format!("{e:#}");
+        assert!(msg.contains("--max-gap") && msg.contains("≥ 0"), "{msg}");
+    }
+
+    #[test]
     fn no_model_is_a_usage_error() {
         let msg = format!("{:#}", ServeConfig::from_args(&args(&[])).unwrap_err());
         assert!(msg.contains("--model"), "{msg}");
