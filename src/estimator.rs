@@ -9,6 +9,11 @@
 //!
 //! Before the first N measurements there is no fit: p̂ is the initial guess and the state comes
 //! from the running filter.
+//!
+//! A window never spans a reset: a time gap longer than `max_gap` median sampling intervals
+//! (the window restarts from the running filter's prediction across the gap), or a running
+//! filter that became non-finite or could not take a measurement for N samples in a row (it
+//! restarts from the model's (x0, P0)). After a reset p̂ stays until N new samples are in.
 
 use std::collections::VecDeque;
 use std::fmt;
@@ -248,6 +253,10 @@ pub struct Estimator {
     /// The running filter's predicted state at the segment's first sample (after a reset).
     segment_prior: Option<Gaussian>,
     window_resets: u64,
+    /// Consecutive samples the running filter could not update with (it only predicted).
+    update_failures: usize,
+    /// Whether the running filter restarts from (x0, P0) at the next sample.
+    restart_filter: bool,
     /// Scratch for the median sampling interval.
     dts: Vec<f64>,
 }
@@ -294,6 +303,8 @@ impl Estimator {
             segment_start: 0,
             segment_prior: None,
             window_resets: 0,
+            update_failures: 0,
+            restart_filter: false,
             dts: Vec::new(),
             model,
             cfg,
@@ -328,7 +339,8 @@ impl Estimator {
         self.failed_fits
     }
     /// Number of window resets: time gaps longer than `max_gap`, and restarts of the running
-    /// filter from the model's (x0, P0) after its prediction became non-finite.
+    /// filter from the model's (x0, P0) after its prediction became non-finite or it could not
+    /// take a measurement for N samples in a row.
     pub fn window_resets(&self) -> u64 {
         self.window_resets
     }
@@ -364,7 +376,12 @@ impl Estimator {
         fit: bool,
     ) -> Result<Estimate, SampleError> {
         self.check(t, u, y)?;
-        if self.is_long_gap(t) {
+        if self.update_failures >= self.cfg.window {
+            // A running filter that has only predicted for a window's worth of samples (its
+            // state ruined, e.g. by a huge input) would ruin every later window prior.
+            self.start_segment();
+            self.restart_filter = true;
+        } else if self.is_long_gap(t) {
             self.start_segment();
         }
         let n_win = self.cfg.window;
@@ -538,6 +555,7 @@ impl Estimator {
         self.segment_start = self.seq;
         self.segment_prior = None;
         self.window_resets += 1;
+        self.update_failures = 0;
     }
 
     /// The name of the first parameter of `p` not strictly inside its domain (an optimiser
@@ -709,7 +727,8 @@ impl Estimator {
         let rf = &mut self.running;
         self.model
             .matrices_into(&self.p_hat, &mut rf.scratch, &mut rf.sys);
-        let mut state = if self.seq == 1 {
+        let restart = std::mem::take(&mut self.restart_filter);
+        let mut state = if self.seq == 1 || restart {
             Gaussian::new(self.model.x0.clone(), self.model.p0.clone())
         } else {
             let prev = &self.buffer[len - 2];
@@ -743,6 +762,9 @@ impl Estimator {
         if filter::update(&mut state, &rf.sys, &newest.y, &newest.u).is_err() {
             // Keep the prediction: a measurement the filter cannot use must not stop the stream.
             state = predicted;
+            self.update_failures += 1;
+        } else {
+            self.update_failures = 0;
         }
         self.buffer[len - 1].filtered = state.clone();
         state

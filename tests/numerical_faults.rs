@@ -136,7 +136,16 @@ fn a_non_positive_innovation_covariance_fails_the_fits_not_the_stream() {
         })
         .collect();
     assert_finite(&ests);
-    for e in &ests[9..] {
+    // The running filter cannot take a measurement either: after N = 10 samples of only
+    // predicting it restarts with a new window (k = 10, 20, 30), so one fit per 10 samples.
+    let fitted: Vec<u64> = ests
+        .iter()
+        .filter(|e| e.fit.is_some())
+        .map(|e| e.seq)
+        .collect();
+    assert_eq!(fitted, vec![9, 19, 29, 39]);
+    assert_eq!((est.failed_fits(), est.window_resets()), (4, 3));
+    for e in ests.iter().filter(|e| e.fit.is_some()) {
         let f = e.fit.as_ref().unwrap();
         assert!(!f.converged, "{f:?}");
         assert!(
@@ -148,8 +157,6 @@ fn a_non_positive_innovation_covariance_fails_the_fits_not_the_stream() {
         );
         assert_eq!(params(e), vec![1.0, 0.0]);
     }
-    assert_eq!(est.failed_fits(), 31);
-    assert_eq!(est.window_resets(), 0);
 }
 
 #[test]
@@ -215,16 +222,27 @@ fn a_huge_input_outlier_keeps_the_last_good_estimate() {
         }
     });
     assert_finite(&ests);
+    // The running filter cannot take the measurements after it: once it has only predicted for
+    // N = 30 samples it restarts from (x0, P0) with a new window (k = 81), and the fits resume
+    // when that window is full (k = 110), tracking the fault of case a (θ = 1.5, σ = 10).
     let good = params(&ests[50]);
-    for e in &ests[51..] {
+    for e in &ests[51..110] {
         assert!(!converged(e), "seq {}", e.seq);
-        assert_eq!(params(e), good);
+        assert_eq!(params(e), good, "seq {}", e.seq);
     }
+    let restart = 51 + ests[51..].iter().position(|e| e.window.len == 1).unwrap();
+    assert_eq!((restart, est.window_resets()), (81, 1));
+    assert!(ests[110..].iter().all(converged));
+    assert!(
+        (params(&ests[200])[0] - 1.5).abs() < 0.1,
+        "{:?}",
+        params(&ests[200])
+    );
     assert_eq!(
         assert_failed_fits_keep_the_estimate(&ests),
         est.failed_fits()
     );
-    assert_eq!(est.failed_fits(), 315 - 51);
+    assert_eq!(est.failed_fits(), 30);
 }
 
 #[test]
