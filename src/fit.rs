@@ -536,9 +536,12 @@ pub fn fit_window(
     let h0: Vec<Vec<f64>> = match inv_hessian_z {
         Some(h) if h.len() == k => h.to_vec(),
         _ => {
+            let f0 = match problem.nll_z(&z0) {
+                Ok(f) => f,
+                Err(e) => return fail(&problem, e.to_string()),
+            };
             let hz = problem
-                .nll_z(&z0)
-                .and_then(|f0| problem.hessian_z(&z0, f0))
+                .hessian_z(&z0, f0)
                 .ok()
                 .filter(|h| h.clone().cholesky().is_some());
             let hz = match hz {

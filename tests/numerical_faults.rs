@@ -180,7 +180,7 @@ fn an_optimiser_running_off_to_the_edge_of_a_domain_is_refused() {
         })
         .map(|e| e.seq)
         .collect();
-    assert_eq!((diverged[0], diverged.len()), (81, 81));
+    assert_eq!((diverged[0], diverged.len()), (61, 43));
     let recovered = 50 + ests[50..].iter().position(converged).unwrap();
     let good = params(&ests[49]);
     for e in &ests[50..recovered] {
@@ -190,7 +190,7 @@ fn an_optimiser_running_off_to_the_edge_of_a_domain_is_refused() {
         assert_failed_fits_keep_the_estimate(&ests),
         est.failed_fits()
     );
-    assert_eq!((est.failed_fits(), recovered), (155, 205));
+    assert_eq!((est.failed_fits(), recovered), (107, 157));
 }
 
 #[test]
