@@ -18,8 +18,17 @@
 //! - `max_queue` — accepted measurements waiting per stream beyond which new ones are refused
 //!   as `queue_full` (default 100000);
 //! - `workers` — fit workers, 0 = one per core (default 0);
-//! - `drain_timeout_ms` — at shutdown, how long in-flight fits may take to finish and publish
-//!   (default 5000);
+//! - `drain_timeout_ms` — at shutdown, how long queued and in-flight fits may take to finish
+//!   and publish; what is left then is dropped and counted (default 1000, so that `kfml serve`
+//!   exits within 2 s of SIGTERM);
+//! - `idle_timeout_ms` — a stream with no accepted sample and no work for this long is evicted
+//!   (its state freed; it starts afresh if it comes back); 0 = never (default 600000);
+//! - `on_time_reset` — what a sample whose `t` is more than `time_reset_s` before the stream's
+//!   last one means: `reject` (SPEC §4: a time-order error, counted) or `restart` (the
+//!   publisher restarted its clock: the stream's window and filter start over, `seq` goes on)
+//!   (default `reject`);
+//! - `time_reset_s` — the backward jump of `t`, seconds, beyond which `on_time_reset` applies;
+//!   smaller steps back are always time-order errors (default 1.0);
 //! - `zenoh_config` — a Zenoh config file (JSON5) used when `--zenoh-config` is not given;
 //! - `estimator` — the estimator settings (unset keys keep [`EstimatorConfig::default`]):
 //!   - `window` (default 30), `prior` (`running` | `refilter`, default `refilter`),
@@ -55,7 +64,23 @@ pub const DEFAULT_MAX_PAYLOAD_BYTES: usize = 64 * 1024;
 /// Default `max_queue`.
 pub const DEFAULT_MAX_QUEUE: usize = 100_000;
 /// Default `drain_timeout_ms`.
-pub const DEFAULT_DRAIN_TIMEOUT_MS: u64 = 5000;
+pub const DEFAULT_DRAIN_TIMEOUT_MS: u64 = 1000;
+/// Default `idle_timeout_ms` (10 minutes).
+pub const DEFAULT_IDLE_TIMEOUT_MS: u64 = 600_000;
+/// Default `time_reset_s`.
+pub const DEFAULT_TIME_RESET_S: f64 = 1.0;
+
+/// What a sample whose `t` jumps back by more than `time_reset_s` means.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OnTimeReset {
+    /// A time-order error like any other (SPEC §4): rejected and counted.
+    #[default]
+    Reject,
+    /// A new time sequence (the publisher restarted): the stream's filter and window start
+    /// over, `seq` continues, and the reset is counted (`time_resets`).
+    Restart,
+}
 
 /// Which input a measurement at t_k waits for before it is processed (SPEC §4 pairing rule).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
@@ -171,6 +196,12 @@ pub struct ConfigFile {
     pub workers: Option<usize>,
     /// Time allowed at shutdown for in-flight fits, ms.
     pub drain_timeout_ms: Option<u64>,
+    /// Idle time after which a stream is evicted, ms (0 = never).
+    pub idle_timeout_ms: Option<u64>,
+    /// What a large backward jump of `t` means.
+    pub on_time_reset: Option<OnTimeReset>,
+    /// Backward jump of `t` (s) beyond which `on_time_reset` applies.
+    pub time_reset_s: Option<f64>,
     /// Zenoh config file, relative to the config file's directory.
     pub zenoh_config: Option<PathBuf>,
     /// Estimator settings.
@@ -221,6 +252,18 @@ pub struct ServeArgs {
     /// Fit workers (0 = one per core).
     #[arg(long)]
     pub workers: Option<usize>,
+    /// At shutdown, how long (ms) queued and in-flight fits may take; the rest is dropped.
+    #[arg(long)]
+    pub drain_timeout_ms: Option<u64>,
+    /// Evict a stream after this long (ms) without an accepted sample (0 = never).
+    #[arg(long)]
+    pub idle_timeout_ms: Option<u64>,
+    /// A backward jump of t beyond --time-reset-s: reject (time_order) or restart the stream.
+    #[arg(long, value_parser = parse_time_reset)]
+    pub on_time_reset: Option<OnTimeReset>,
+    /// Backward jump of t (seconds) beyond which --on-time-reset applies.
+    #[arg(long)]
+    pub time_reset_s: Option<f64>,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub estimator: EstimatorArgs,
@@ -235,6 +278,16 @@ fn parse_pairing(s: &str) -> Result<InputPairing, String> {
         "previous" => Ok(InputPairing::Previous),
         _ => Err(format!(
             "unknown input pairing {s:?} (expected current or previous)"
+        )),
+    }
+}
+
+fn parse_time_reset(s: &str) -> Result<OnTimeReset, String> {
+    match s {
+        "reject" => Ok(OnTimeReset::Reject),
+        "restart" => Ok(OnTimeReset::Restart),
+        _ => Err(format!(
+            "unknown time-reset policy {s:?} (expected reject or restart)"
         )),
     }
 }
@@ -262,6 +315,12 @@ pub struct ServeConfig {
     pub workers: usize,
     /// Time allowed at shutdown for in-flight fits.
     pub drain_timeout: Duration,
+    /// Idle time after which a stream is evicted (None = never).
+    pub idle_timeout: Option<Duration>,
+    /// What a large backward jump of `t` means.
+    pub on_time_reset: OnTimeReset,
+    /// Backward jump of `t` (s) beyond which `on_time_reset` applies.
+    pub time_reset_s: f64,
     /// The Zenoh session's config.
     pub zenoh: zenoh::Config,
 }
@@ -285,6 +344,9 @@ impl ServeConfig {
             max_queue: DEFAULT_MAX_QUEUE,
             workers: cores(),
             drain_timeout: Duration::from_millis(DEFAULT_DRAIN_TIMEOUT_MS),
+            idle_timeout: Some(Duration::from_millis(DEFAULT_IDLE_TIMEOUT_MS)),
+            on_time_reset: OnTimeReset::default(),
+            time_reset_s: DEFAULT_TIME_RESET_S,
             zenoh,
         }
     }
@@ -340,8 +402,17 @@ impl ServeConfig {
         if let Some(v) = args.workers.or(file.workers) {
             c.workers = if v == 0 { cores() } else { v };
         }
-        if let Some(v) = file.drain_timeout_ms {
+        if let Some(v) = args.drain_timeout_ms.or(file.drain_timeout_ms) {
             c.drain_timeout = Duration::from_millis(v);
+        }
+        if let Some(v) = args.idle_timeout_ms.or(file.idle_timeout_ms) {
+            c.idle_timeout = (v > 0).then(|| Duration::from_millis(v));
+        }
+        if let Some(v) = args.on_time_reset.or(file.on_time_reset) {
+            c.on_time_reset = v;
+        }
+        if let Some(v) = args.time_reset_s.or(file.time_reset_s) {
+            c.time_reset_s = v;
         }
         let e = &args.estimator;
         c.validate(|field| {
@@ -349,6 +420,7 @@ impl ServeConfig {
                 "prefix" => args.prefix.is_some(),
                 "max_streams" => args.max_streams.is_some(),
                 "max_payload_bytes" => args.max_payload_bytes.is_some(),
+                "time_reset_s" => args.time_reset_s.is_some(),
                 "estimator.window" => e.window.is_some(),
                 "estimator.inflate" => e.inflate.is_some(),
                 "estimator.threshold" => e.threshold.is_some(),
@@ -385,6 +457,12 @@ impl ServeConfig {
         }
         if self.max_queue == 0 {
             fail("max_queue", "must be at least 1".into())?;
+        }
+        if !(self.time_reset_s.is_finite() && self.time_reset_s > 0.0) {
+            fail(
+                "time_reset_s",
+                format!("{} must be a positive number of seconds", self.time_reset_s),
+            )?;
         }
         let e = &self.estimator;
         if e.window == 0 {
@@ -503,6 +581,9 @@ mod tests {
         assert_eq!(c.max_streams, 1024);
         assert_eq!(c.max_payload_bytes, 65536);
         assert!(c.workers >= 1);
+        assert_eq!(c.idle_timeout, Some(Duration::from_secs(600)));
+        assert_eq!(c.on_time_reset, OnTimeReset::Reject);
+        assert_eq!(c.drain_timeout, Duration::from_millis(1000));
     }
 
     #[test]
@@ -536,6 +617,20 @@ mod tests {
         let e = ServeConfig::from_args(&args(&["-c", &cfg, "--prefix", "kfml/*"])).unwrap_err();
         let msg = format!("{e:#}");
         assert!(msg.contains("--prefix"), "{msg}");
+        let e = ServeConfig::from_args(&args(&["-c", &cfg, "--time-reset-s", "-1"])).unwrap_err();
+        let msg = format!("{e:#}");
+        assert!(msg.contains("--time-reset-s"), "{msg}");
+        let c = ServeConfig::from_args(&args(&[
+            "-c",
+            &cfg,
+            "--idle-timeout-ms",
+            "0",
+            "--on-time-reset",
+            "restart",
+        ]))
+        .unwrap();
+        assert_eq!(c.idle_timeout, None);
+        assert_eq!(c.on_time_reset, OnTimeReset::Restart);
     }
 
     #[test]

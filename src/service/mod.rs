@@ -14,12 +14,22 @@
 //!    ([`stream`]): older samples stepped without a fit, the newest with one, every estimate
 //!    published in `seq` order through a [`sink::Sink`] (Zenoh: `<prefix>/<stream>/estimate`,
 //!    `…/fault` on every change of the decision);
-//! 4. a queryable on `<prefix>/*/status` answers with [`stream::StreamStatus`] as JSON.
+//! 4. a queryable on `<prefix>/*/status` answers with [`stream::StreamStatus`] as JSON, one on
+//!    `<prefix>/status` with [`stream::DaemonStatus`] (daemon-wide counts and totals).
+//!
+//! Limits: at most `max_streams` streams have state (samples of further stream ids are refused
+//! and counted, distinct refused ids remembered as 64-bit hashes, at most
+//! [`MAX_REFUSED_IDS`]); a stream with no accepted sample and no work for `idle_timeout` is
+//! evicted (its counts go into the daemon totals). A sample whose `t` jumps back by more than
+//! `time_reset_s` is, with `on_time_reset: restart`, the start of a new time sequence: the
+//! stream's pairing and estimator start over (queued work of the old sequence is finished
+//! first), `seq` continues.
 //!
 //! Shutdown ([`Daemon::run`]'s future resolves): the subscribers are undeclared, samples already
 //! received are still handled, measurements still waiting for an input are released with the
 //! last input held, in-flight and queued fits finish and are published (up to
-//! `drain_timeout`), then the session is closed.
+//! `drain_timeout`); past it the queued measurements are dropped and counted (a fit in flight
+//! still completes, so only whole estimates are published), then the session is closed.
 
 pub mod intake;
 pub mod pairing;
@@ -27,10 +37,12 @@ pub mod sink;
 pub mod stream;
 
 use std::cmp::Reverse;
+use std::collections::hash_map::RandomState;
 use std::collections::{BinaryHeap, HashMap, HashSet};
 use std::future::Future;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, RwLock};
+use std::hash::BuildHasher;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -41,19 +53,27 @@ use zenoh::bytes::Encoding;
 use zenoh::key_expr::KeyExpr;
 use zenoh::sample::Sample;
 
-use crate::config::{validate_chunk, ServeConfig};
+use crate::config::{validate_chunk, OnTimeReset, ServeConfig};
 use crate::estimator::Estimator;
+use crate::wire::{InputSample, MeasurementSample};
 
 use intake::{parse_input, parse_measurement, Reason, Rejection};
 use pairing::{Pairing, Ready};
 use sink::{Sink, ZenohSink};
-use stream::{lock, DaemonCounts, StreamShared};
+use stream::{lock, DaemonCounts, DaemonStatus, Job, StreamShared, Totals};
 
 /// Samples the receive callback may queue ahead of the receiver before it blocks.
 pub const INTAKE_CAPACITY: usize = 8192;
 
-/// Distinct refused stream ids remembered (beyond, refused samples are still counted).
-const MAX_REFUSED_IDS: usize = 65536;
+/// Distinct refused stream ids remembered, as 64-bit hashes (≈ 2.4 MB at most); beyond,
+/// `refused_streams` stops growing while `refused_samples` still counts.
+pub const MAX_REFUSED_IDS: usize = 200_000;
+
+/// Samples the receiver handles before it yields to the other tasks (status, drivers).
+const YIELD_EVERY: u32 = 64;
+
+/// How long, past the drain timeout, shutdown waits for the fits still in flight.
+const ABORT_GRACE: Duration = Duration::from_millis(300);
 
 /// Minimum interval between two rejection warnings of one stream.
 const LOG_INTERVAL: Duration = Duration::from_secs(1);
@@ -102,6 +122,8 @@ pub struct Report {
     pub fits: u64,
     /// Window fits skipped (newest window won).
     pub skipped_fits: u64,
+    /// Accepted measurements dropped unestimated at shutdown (past the drain timeout).
+    pub dropped: u64,
 }
 
 /// Which subscriber a sample came from.
@@ -111,7 +133,7 @@ enum Kind {
     Measurement,
 }
 
-/// What the status queryable and the receiver share.
+/// What the status queryables and the receiver share.
 struct Registry {
     prefix: String,
     max_streams: usize,
@@ -119,6 +141,11 @@ struct Registry {
     refused_streams: AtomicU64,
     refused_samples: AtomicU64,
     bad_key: AtomicU64,
+    evicted_streams: AtomicU64,
+    /// Totals of the evicted streams.
+    retired: Mutex<Totals>,
+    started: Instant,
+    zid: String,
 }
 
 impl Registry {
@@ -129,7 +156,18 @@ impl Registry {
             refused_streams: self.refused_streams.load(Ordering::Relaxed),
             refused_samples: self.refused_samples.load(Ordering::Relaxed),
             bad_key: self.bad_key.load(Ordering::Relaxed),
+            evicted_streams: self.evicted_streams.load(Ordering::Relaxed),
         }
+    }
+
+    /// Totals over the daemon's life: the streams with state and the evicted ones.
+    fn totals(&self) -> (usize, Totals) {
+        let streams = self.streams.read().unwrap_or_else(|p| p.into_inner());
+        let mut t = lock(&self.retired).clone();
+        for s in streams.values() {
+            t.add(&s.counts());
+        }
+        (streams.len(), t)
     }
 }
 
@@ -142,8 +180,12 @@ pub struct Daemon {
     registry: Arc<Registry>,
     intake: flume::Receiver<(Kind, Sample)>,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
-    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    queryable: Queryable,
+    daemon_queryable: Queryable,
 }
+
+/// A queryable with the default FIFO handler.
+type Queryable = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>;
 
 impl Daemon {
     /// Opens a Zenoh session from `config.zenoh` and declares everything; publishes on Zenoh.
@@ -184,17 +226,24 @@ impl Daemon {
             subscribers.push(sub);
         }
         let status_key = format!("{prefix}/*/status");
-        let queryable = session
-            .declare_queryable(status_key.clone())
-            .await
-            .map_err(anyhow::Error::from_boxed)
-            .with_context(|| format!("cannot declare the queryable {status_key}"))?;
+        let daemon_key = format!("{prefix}/status");
+        let mut queryables = Vec::new();
+        for key in [&status_key, &daemon_key] {
+            let q = session
+                .declare_queryable(key.clone())
+                .await
+                .map_err(anyhow::Error::from_boxed)
+                .with_context(|| format!("cannot declare the queryable {key}"))?;
+            queryables.push(q);
+        }
+        let daemon_queryable = queryables.pop().expect("two queryables");
+        let queryable = queryables.pop().expect("two queryables");
         info!(
             prefix = %prefix,
             model = %config.model.name,
             window = config.estimator.window,
             workers = config.workers,
-            "serving {prefix}/*/input, {prefix}/*/measurement, {status_key}"
+            "serving {prefix}/*/input, {prefix}/*/measurement, {status_key}, {daemon_key}"
         );
         let registry = Arc::new(Registry {
             prefix,
@@ -203,6 +252,10 @@ impl Daemon {
             refused_streams: AtomicU64::new(0),
             refused_samples: AtomicU64::new(0),
             bad_key: AtomicU64::new(0),
+            evicted_streams: AtomicU64::new(0),
+            retired: Mutex::new(Totals::default()),
+            started: Instant::now(),
+            zid: session.zid().to_string(),
         });
         Ok(Daemon {
             config: Arc::new(config),
@@ -213,6 +266,7 @@ impl Daemon {
             intake: rx,
             subscribers,
             queryable,
+            daemon_queryable,
         })
     }
 
@@ -232,8 +286,20 @@ impl Daemon {
             intake,
             subscribers,
             queryable,
+            daemon_queryable,
         } = self;
         let status_task = tokio::spawn(serve_status(queryable, registry.clone()));
+        let info = DaemonInfo {
+            model: config.model.name.clone(),
+            window: config.estimator.window,
+            workers: config.workers,
+            idle_timeout_ms: config.idle_timeout.map(|d| d.as_millis() as u64),
+        };
+        let daemon_status_task = tokio::spawn(serve_daemon_status(
+            daemon_queryable,
+            registry.clone(),
+            info,
+        ));
         let mut rx = Receiver {
             workers: Arc::new(Semaphore::new(config.workers.max(1))),
             config: config.clone(),
@@ -241,24 +307,43 @@ impl Daemon {
             sink,
             streams: HashMap::new(),
             refused_ids: HashSet::new(),
+            id_hasher: RandomState::new(),
             deadlines: BinaryHeap::new(),
             drivers: JoinSet::new(),
             bad_key_log: RateLimit::default(),
+            refused_log: RateLimit::default(),
             ready: Vec::new(),
+            abort: Arc::new(AtomicBool::new(false)),
         };
+        // The idle scan runs a few times per idle period (at most every second).
+        let scan = config.idle_timeout.map_or(Duration::from_secs(3600), |d| {
+            (d / 4).clamp(Duration::from_millis(10), Duration::from_secs(1))
+        });
+        let mut evict_tick = tokio::time::interval(scan);
+        evict_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut handled: u32 = 0;
         tokio::pin!(shutdown);
         loop {
             let deadline = rx.deadlines.peek().map(|Reverse((d, _))| *d);
             tokio::select! {
                 _ = &mut shutdown => break,
                 ev = intake.recv_async() => match ev {
-                    Ok((kind, sample)) => rx.handle(kind, &sample, Instant::now()),
+                    Ok((kind, sample)) => {
+                        rx.handle(kind, &sample, Instant::now());
+                        handled = handled.wrapping_add(1);
+                        if handled % YIELD_EVERY == 0 {
+                            // Under a flood the channel is never empty: let the status
+                            // queryables and the drivers have this thread now and then.
+                            tokio::task::yield_now().await;
+                        }
+                    }
                     Err(_) => {
                         error!("the Zenoh subscribers stopped");
                         break;
                     }
                 },
                 _ = sleep_until(deadline), if deadline.is_some() => rx.expire(Instant::now()),
+                _ = evict_tick.tick(), if config.idle_timeout.is_some() => rx.evict(Instant::now()),
                 Some(res) = rx.drivers.join_next(), if !rx.drivers.is_empty() => {
                     if let Err(e) = res {
                         error!("a stream driver failed: {e}");
@@ -292,26 +377,28 @@ impl Daemon {
             rx.handle(kind, &sample, now);
         }
         rx.flush();
-        let drained = tokio::time::timeout(config.drain_timeout, async {
-            while let Some(res) = rx.drivers.join_next().await {
-                if let Err(e) = res {
-                    error!("a stream driver failed: {e}");
-                }
+        if !rx.drain(config.drain_timeout).await {
+            // Queued measurements are dropped from here on; the fits in flight complete.
+            rx.abort.store(true, Ordering::Relaxed);
+            if !rx.drain(ABORT_GRACE).await {
+                error!("fits still running {ABORT_GRACE:?} past the drain timeout; leaving them");
             }
-        })
-        .await;
-        if drained.is_err() {
-            error!(
-                "fits still running after {:?}; their estimates are not published",
+        }
+        status_task.abort();
+        daemon_status_task.abort();
+        let report = rx.report();
+        if report.dropped > 0 {
+            warn!(
+                dropped = report.dropped,
+                "measurements dropped unestimated: the drain timeout of {:?} passed",
                 config.drain_timeout
             );
         }
-        status_task.abort();
-        let report = rx.report();
         info!(
             streams = report.streams,
             accepted = report.accepted,
             published = report.estimates,
+            dropped = report.dropped,
             rejected = report.rejected,
             fits = report.fits,
             skipped_fits = report.skipped_fits,
@@ -363,6 +450,8 @@ struct RecvStream {
     /// The deadline already in the heap for the pairing's oldest waiting measurement.
     armed: Option<Instant>,
     log: RateLimit,
+    /// When the stream was created or last accepted a sample.
+    last_active: Instant,
 }
 
 /// The receive path: everything here is quick; fits run elsewhere.
@@ -372,11 +461,31 @@ struct Receiver {
     sink: Arc<dyn Sink>,
     workers: Arc<Semaphore>,
     streams: HashMap<String, RecvStream>,
-    refused_ids: HashSet<String>,
+    /// Hashes of the refused stream ids (at most [`MAX_REFUSED_IDS`]).
+    refused_ids: HashSet<u64>,
+    id_hasher: RandomState,
     deadlines: BinaryHeap<Reverse<(Instant, String)>>,
     drivers: JoinSet<()>,
     bad_key_log: RateLimit,
+    refused_log: RateLimit,
     ready: Vec<Ready>,
+    /// Set at shutdown once the drain timeout passed: queued work is dropped.
+    abort: Arc<AtomicBool>,
+}
+
+/// A parsed sample.
+enum Parsed {
+    Input(InputSample),
+    Measurement(MeasurementSample),
+}
+
+impl Parsed {
+    fn t(&self) -> f64 {
+        match self {
+            Parsed::Input(i) => i.t,
+            Parsed::Measurement(m) => m.t,
+        }
+    }
 }
 
 impl Receiver {
@@ -405,80 +514,157 @@ impl Receiver {
                 return;
             }
         };
-        if !self.streams.contains_key(id) && !self.create(id) {
+        if !self.streams.contains_key(id) && !self.create(id, now) {
             return;
         }
+        let result = self.parse(kind, sample).and_then(|p| {
+            if self.jumps_back(id, &p) {
+                self.restart(id, p.t(), now);
+            }
+            self.accept(id, p, now)
+        });
+        if let Err(rej) = result {
+            let s = self.streams.get_mut(id).expect("stream exists");
+            s.shared.reject(rej.reason);
+            if let Some(n) = s.log.allow(now) {
+                warn!(stream = id, key, suppressed = n, "rejected sample ({rej})");
+            }
+            return;
+        }
+        self.release(id, now, false);
+    }
+
+    /// Checks the payload's size and parses it.
+    fn parse(&self, kind: Kind, sample: &Sample) -> Result<Parsed, Rejection> {
         let max_payload = self.config.max_payload_bytes;
-        let max_queue = self.config.max_queue;
-        let s = self.streams.get_mut(id).expect("stream exists");
         let payload = sample.payload();
-        let result = if payload.len() > max_payload {
-            Err(Rejection::new(
+        if payload.len() > max_payload {
+            return Err(Rejection::new(
                 Reason::TooLarge,
                 format!("{} bytes (at most {max_payload})", payload.len()),
-            ))
-        } else {
-            let bytes = payload.to_bytes();
-            match kind {
-                Kind::Input => parse_input(&bytes).and_then(|i| s.pairing.accept_input(i)),
-                Kind::Measurement => parse_measurement(&bytes)
-                    .and_then(|m| {
-                        let queued = s.pairing.pending() + lock(&s.shared.work).jobs.len();
-                        if queued >= max_queue {
-                            return Err(Rejection::new(
-                                Reason::QueueFull,
-                                format!("{queued} measurements already waiting"),
-                            ));
-                        }
-                        let t = m.t;
-                        s.pairing.accept_measurement(m, now).map(|()| t)
-                    })
-                    .map(|t| {
-                        let mut st = lock(&s.shared.stats);
-                        st.accepted += 1;
-                        st.last_t = Some(t);
-                    }),
-            }
+            ));
+        }
+        let bytes = payload.to_bytes();
+        match kind {
+            Kind::Input => parse_input(&bytes).map(Parsed::Input),
+            Kind::Measurement => parse_measurement(&bytes).map(Parsed::Measurement),
+        }
+    }
+
+    /// Whether `p` starts a new time sequence of stream `id` (`on_time_reset: restart` and
+    /// its `t` more than `time_reset_s` before the last one of its kind).
+    fn jumps_back(&self, id: &str, p: &Parsed) -> bool {
+        if self.config.on_time_reset != OnTimeReset::Restart {
+            return false;
+        }
+        let s = &self.streams[id];
+        let last = match p {
+            Parsed::Input(_) => s.pairing.last_input_t(),
+            Parsed::Measurement(_) => s.pairing.last_measurement_t(),
         };
-        match result {
-            Ok(()) => {
-                if kind == Kind::Input {
-                    lock(&s.shared.stats).inputs += 1;
-                }
-            }
-            Err(rej) => {
-                s.shared.reject(rej.reason);
-                if let Some(n) = s.log.allow(now) {
-                    warn!(stream = id, key, suppressed = n, "rejected sample ({rej})");
-                }
-                return;
+        last.is_some_and(|last| p.t() < last - self.config.time_reset_s)
+    }
+
+    /// Starts stream `id` over at time `t`: what waits for an input is released with the last
+    /// input held, then the pairing and (after the queued work) the estimator are new.
+    fn restart(&mut self, id: &str, t: f64, now: Instant) {
+        self.release(id, now, true);
+        let fresh = self.new_estimator(id);
+        let pairing = self.new_pairing();
+        let s = self.streams.get_mut(id).expect("stream exists");
+        let last_t = s.pairing.last_measurement_t();
+        s.pairing = pairing;
+        s.armed = None;
+        {
+            let mut w = lock(&s.shared.work);
+            if w.busy || !w.jobs.is_empty() {
+                w.jobs.push_back(Job::Reset(Box::new(fresh)));
+            } else {
+                // No worker owns the stream (only this thread starts one): reset it here.
+                drop(w);
+                let mut e = lock(&s.shared.engine);
+                e.seq_base += e.estimator.accepted();
+                e.estimator = fresh;
             }
         }
-        let id = id.to_string();
-        self.release(&id, now, false);
+        let mut st = lock(&s.shared.stats);
+        st.time_resets += 1;
+        st.last_t = None;
+        warn!(
+            stream = id,
+            t,
+            last_t,
+            "t went back by more than {} s: a new time sequence, the stream starts over",
+            self.config.time_reset_s
+        );
+    }
+
+    /// Records an accepted sample in stream `id`'s pairing, or says why not.
+    fn accept(&mut self, id: &str, p: Parsed, now: Instant) -> Result<(), Rejection> {
+        let max_queue = self.config.max_queue;
+        let s = self.streams.get_mut(id).expect("stream exists");
+        match p {
+            Parsed::Input(i) => {
+                s.pairing.accept_input(i)?;
+                lock(&s.shared.stats).inputs += 1;
+            }
+            Parsed::Measurement(m) => {
+                let queued = s.pairing.pending() + lock(&s.shared.work).jobs.len();
+                if queued >= max_queue {
+                    return Err(Rejection::new(
+                        Reason::QueueFull,
+                        format!("{queued} measurements already waiting"),
+                    ));
+                }
+                let t = m.t;
+                s.pairing.accept_measurement(m, now)?;
+                let mut st = lock(&s.shared.stats);
+                st.accepted += 1;
+                st.last_t = Some(t);
+            }
+        }
+        s.last_active = now;
+        Ok(())
+    }
+
+    fn new_estimator(&self, id: &str) -> Estimator {
+        Estimator::new(id, self.config.model.clone(), self.config.estimator.clone())
+    }
+
+    fn new_pairing(&self) -> Pairing {
+        let model = &self.config.model;
+        Pairing::new(
+            model.m(),
+            model.r(),
+            self.config.input_pairing,
+            self.config.input_wait,
+        )
     }
 
     /// Creates a stream's state, unless the limit is reached (then counts the refusal).
-    fn create(&mut self, id: &str) -> bool {
+    fn create(&mut self, id: &str, now: Instant) -> bool {
         if self.streams.len() >= self.config.max_streams {
             self.registry
                 .refused_samples
                 .fetch_add(1, Ordering::Relaxed);
-            if self.refused_ids.len() < MAX_REFUSED_IDS && self.refused_ids.insert(id.into()) {
+            let hash = self.id_hasher.hash_one(id);
+            if self.refused_ids.len() < MAX_REFUSED_IDS && self.refused_ids.insert(hash) {
                 self.registry
                     .refused_streams
                     .fetch_add(1, Ordering::Relaxed);
-                warn!(
-                    stream = id,
-                    max_streams = self.config.max_streams,
-                    "stream refused: the daemon is at its stream limit"
-                );
+                if let Some(n) = self.refused_log.allow(now) {
+                    warn!(
+                        stream = id,
+                        max_streams = self.config.max_streams,
+                        suppressed = n,
+                        "stream refused: the daemon is at its stream limit"
+                    );
+                }
             }
             return false;
         }
-        let model = &self.config.model;
-        let estimator = Estimator::new(id, model.clone(), self.config.estimator.clone());
-        let shared = Arc::new(StreamShared::new(id, estimator));
+        let shared = Arc::new(StreamShared::new(id, self.new_estimator(id)));
+        let pairing = self.new_pairing();
         self.registry
             .streams
             .write()
@@ -488,17 +674,13 @@ impl Receiver {
             id.to_string(),
             RecvStream {
                 shared,
-                pairing: Pairing::new(
-                    model.m(),
-                    model.r(),
-                    self.config.input_pairing,
-                    self.config.input_wait,
-                ),
+                pairing,
                 armed: None,
                 log: RateLimit::default(),
+                last_active: now,
             },
         );
-        info!(stream = id, "new stream");
+        debug!(stream = id, "new stream");
         true
     }
 
@@ -522,14 +704,15 @@ impl Receiver {
         }
         let start = {
             let mut w = lock(&s.shared.work);
-            w.jobs.extend(self.ready.drain(..));
+            w.jobs.extend(self.ready.drain(..).map(Job::Sample));
             !std::mem::replace(&mut w.busy, true)
         };
         if start {
             let shared = s.shared.clone();
             let sink = self.sink.clone();
             let workers = self.workers.clone();
-            self.drivers.spawn(drive(shared, sink, workers));
+            let abort = self.abort.clone();
+            self.drivers.spawn(drive(shared, sink, workers, abort));
         }
     }
 
@@ -557,27 +740,85 @@ impl Receiver {
         self.deadlines.clear();
     }
 
-    fn report(&self) -> Report {
-        let mut r = Report {
-            streams: self.streams.len(),
-            rejected: self.registry.refused_samples.load(Ordering::Relaxed)
-                + self.registry.bad_key.load(Ordering::Relaxed),
-            ..Report::default()
+    /// Evicts the streams idle for `idle_timeout` (no accepted sample, nothing waiting or
+    /// queued); their counts go into the daemon's totals.
+    fn evict(&mut self, now: Instant) {
+        let Some(idle) = self.config.idle_timeout else {
+            return;
         };
-        for s in self.streams.values() {
-            let st = lock(&s.shared.stats);
-            r.accepted += st.accepted;
-            r.estimates += st.estimates;
-            r.rejected += st.rejected.values().sum::<u64>();
-            r.fits += st.fits;
-            r.skipped_fits += st.skipped_fits;
+        let stale: Vec<String> = self
+            .streams
+            .iter()
+            .filter(|(_, s)| {
+                now.duration_since(s.last_active) >= idle && s.pairing.pending() == 0 && {
+                    let w = lock(&s.shared.work);
+                    w.jobs.is_empty() && !w.busy
+                }
+            })
+            .map(|(id, _)| id.clone())
+            .collect();
+        if stale.is_empty() {
+            return;
         }
-        r
+        let mut registry = self
+            .registry
+            .streams
+            .write()
+            .unwrap_or_else(|p| p.into_inner());
+        let mut retired = lock(&self.registry.retired);
+        for id in &stale {
+            if let Some(s) = self.streams.remove(id) {
+                retired.add(&s.shared.counts());
+                debug!(stream = %id, "stream evicted (idle)");
+            }
+            registry.remove(id);
+        }
+        self.registry
+            .evicted_streams
+            .fetch_add(stale.len() as u64, Ordering::Relaxed);
+        info!(
+            evicted = stale.len(),
+            streams = registry.len(),
+            "evicted streams idle for {idle:?}"
+        );
+    }
+
+    /// Waits for every driver to finish, at most `limit`; whether they all did.
+    async fn drain(&mut self, limit: Duration) -> bool {
+        tokio::time::timeout(limit, async {
+            while let Some(res) = self.drivers.join_next().await {
+                if let Err(e) = res {
+                    error!("a stream driver failed: {e}");
+                }
+            }
+        })
+        .await
+        .is_ok()
+    }
+
+    fn report(&self) -> Report {
+        let (streams, t) = self.registry.totals();
+        Report {
+            streams,
+            accepted: t.accepted,
+            estimates: t.estimates,
+            rejected: t.rejected
+                + self.registry.refused_samples.load(Ordering::Relaxed)
+                + self.registry.bad_key.load(Ordering::Relaxed),
+            fits: t.fits,
+            skipped_fits: t.skipped_fits,
+            dropped: t.dropped,
+        }
     }
 }
 
 /// Runs a stream's queue on the worker pool until it is empty. One driver per busy stream.
-async fn drive(stream: Arc<StreamShared>, sink: Arc<dyn Sink>, workers: Arc<Semaphore>) {
+async fn drive(
+    stream: Arc<StreamShared>,
+    sink: Arc<dyn Sink>,
+    workers: Arc<Semaphore>,
+    abort: Arc<AtomicBool>,
+) {
     loop {
         // Waiting here (not in the blocking pool) bounds the fits to `workers` at a time, and
         // the semaphore's FIFO order lets streams take turns.
@@ -586,9 +827,10 @@ async fn drive(stream: Arc<StreamShared>, sink: Arc<dyn Sink>, workers: Arc<Sema
         };
         let s = stream.clone();
         let k = sink.clone();
+        let a = abort.clone();
         let done = tokio::task::spawn_blocking(move || {
             let _permit = permit;
-            s.run_batch(&*k)
+            s.run_batch(&*k, &a)
         })
         .await;
         if let Err(e) = done {
@@ -603,26 +845,37 @@ async fn drive(stream: Arc<StreamShared>, sink: Arc<dyn Sink>, workers: Arc<Sema
 }
 
 /// Answers status queries until the queryable goes away.
-async fn serve_status(
-    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
-    registry: Arc<Registry>,
-) {
+async fn serve_status(queryable: Queryable, registry: Arc<Registry>) {
     while let Ok(query) = queryable.recv_async().await {
         let answers: Vec<(String, String)> = {
             let streams = registry.streams.read().unwrap_or_else(|p| p.into_inner());
             let daemon = registry.daemon_counts(streams.len());
-            streams
-                .iter()
-                .filter_map(|(id, s)| {
-                    let key = format!("{}/{id}/status", registry.prefix);
-                    let ke = KeyExpr::new(key.clone()).ok()?;
-                    query.key_expr().intersects(&ke).then(|| {
-                        let json = serde_json::to_string(&s.status(daemon.clone()))
-                            .expect("status serialises");
-                        (key, json)
+            let answer = |id: &str, s: &StreamShared| {
+                let json =
+                    serde_json::to_string(&s.status(daemon.clone())).expect("status serialises");
+                (format!("{}/{id}/status", registry.prefix), json)
+            };
+            let ke = query.key_expr();
+            if !ke.is_wild() {
+                // One stream: a lookup, not a scan of every stream.
+                ke.as_str()
+                    .strip_prefix(registry.prefix.as_str())
+                    .and_then(|r| r.strip_prefix('/'))
+                    .and_then(|r| r.strip_suffix("/status"))
+                    .and_then(|id| streams.get_key_value(id))
+                    .map(|(id, s)| answer(id, s))
+                    .into_iter()
+                    .collect()
+            } else {
+                streams
+                    .iter()
+                    .filter(|(id, _)| {
+                        KeyExpr::new(format!("{}/{id}/status", registry.prefix))
+                            .is_ok_and(|k| ke.intersects(&k))
                     })
-                })
-                .collect()
+                    .map(|(id, s)| answer(id, s))
+                    .collect()
+            }
         };
         if answers.is_empty() && !query.key_expr().is_wild() {
             let body = serde_json::json!({
@@ -645,6 +898,41 @@ async fn serve_status(
             {
                 debug!("status reply failed: {e}");
             }
+        }
+    }
+}
+
+/// The fixed part of the daemon's status.
+struct DaemonInfo {
+    model: String,
+    window: usize,
+    workers: usize,
+    idle_timeout_ms: Option<u64>,
+}
+
+/// Answers `<prefix>/status` queries until the queryable goes away.
+async fn serve_daemon_status(queryable: Queryable, registry: Arc<Registry>, info: DaemonInfo) {
+    while let Ok(query) = queryable.recv_async().await {
+        let (streams, totals) = registry.totals();
+        let status = DaemonStatus {
+            prefix: registry.prefix.clone(),
+            zid: registry.zid.clone(),
+            uptime_s: registry.started.elapsed().as_secs_f64(),
+            model: info.model.clone(),
+            window: info.window,
+            workers: info.workers,
+            idle_timeout_ms: info.idle_timeout_ms,
+            daemon: registry.daemon_counts(streams),
+            totals,
+        };
+        let json = serde_json::to_string(&status).expect("status serialises");
+        let key = format!("{}/status", registry.prefix);
+        if let Err(e) = query
+            .reply(key, json)
+            .encoding(Encoding::APPLICATION_JSON)
+            .await
+        {
+            debug!("daemon status reply failed: {e}");
         }
     }
 }

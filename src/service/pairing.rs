@@ -105,8 +105,14 @@ impl Pairing {
         self.pending.front().map(|p| p.arrived + self.wait)
     }
 
-    fn last_input_t(&self) -> Option<f64> {
+    /// Time of the newest accepted input.
+    pub fn last_input_t(&self) -> Option<f64> {
         self.inputs.back().map(|(t, _)| *t)
+    }
+
+    /// Time of the newest accepted measurement.
+    pub fn last_measurement_t(&self) -> Option<f64> {
+        self.last_measurement_t
     }
 
     /// Records an input if it is valid (right length, finite, after the last input).

@@ -8,6 +8,7 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
 use zenoh::bytes::Encoding;
+use zenoh::key_expr::KeyExpr;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
@@ -29,6 +30,12 @@ pub trait StreamSink: Send {
 
 /// Publishes on `<prefix>/<stream>/estimate` and `<prefix>/<stream>/fault`, JSON,
 /// `CongestionControl::Block`.
+///
+/// Through `Session::put`, not declared publishers: a declared publisher declares its key
+/// expression, i.e. adds an entry to Zenoh's routing tables, and every sample that arrives on
+/// an undeclared key is matched against all entries. With two per stream, a flood of new
+/// stream ids cost O(streams) per sample (measured: 20 000 refused samples took 3.1 s at 1024
+/// streams, 0.15 s at 1 stream); with plain puts the tables do not grow with the streams.
 #[derive(Clone)]
 pub struct ZenohSink {
     session: zenoh::Session,
@@ -44,49 +51,52 @@ impl ZenohSink {
         }
     }
 
-    fn publisher(&self, key: String) -> Result<zenoh::pubsub::Publisher<'static>> {
-        self.session
-            .declare_publisher(key.clone())
-            .encoding(Encoding::APPLICATION_JSON)
-            .congestion_control(CongestionControl::Block)
-            .wait()
+    fn key(&self, stream: &str, suffix: &str) -> Result<KeyExpr<'static>> {
+        let key = format!("{}/{stream}/{suffix}", self.prefix);
+        KeyExpr::new(key.clone())
             .map_err(anyhow::Error::from_boxed)
-            .with_context(|| format!("cannot declare a publisher on {key}"))
+            .with_context(|| format!("invalid key {key:?}"))
     }
 }
 
 impl Sink for ZenohSink {
     fn open(&self, stream: &str) -> Result<Box<dyn StreamSink>> {
         Ok(Box::new(ZenohStreamSink {
-            estimate: self.publisher(format!("{}/{stream}/estimate", self.prefix))?,
-            fault: self.publisher(format!("{}/{stream}/fault", self.prefix))?,
+            session: self.session.clone(),
+            estimate: self.key(stream, "estimate")?,
+            fault: self.key(stream, "fault")?,
         }))
     }
 }
 
 struct ZenohStreamSink {
-    estimate: zenoh::pubsub::Publisher<'static>,
-    fault: zenoh::pubsub::Publisher<'static>,
+    session: zenoh::Session,
+    estimate: KeyExpr<'static>,
+    fault: KeyExpr<'static>,
+}
+
+impl ZenohStreamSink {
+    fn put(&self, key: &KeyExpr<'static>, json: String) -> Result<()> {
+        self.session
+            .put(key, json)
+            .encoding(Encoding::APPLICATION_JSON)
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(anyhow::Error::from_boxed)
+            .with_context(|| format!("publishing on {key}"))
+    }
 }
 
 impl StreamSink for ZenohStreamSink {
     fn estimate(&mut self, estimate: &Estimate) -> Result<()> {
         // The same serialisation as `kfml fit` prints.
         let json = serde_json::to_string(estimate)?;
-        self.estimate
-            .put(json)
-            .wait()
-            .map_err(anyhow::Error::from_boxed)
-            .with_context(|| format!("publishing on {}", self.estimate.key_expr()))
+        self.put(&self.estimate, json)
     }
 
     fn fault(&mut self, event: &FaultEvent) -> Result<()> {
         let json = serde_json::to_string(event)?;
-        self.fault
-            .put(json)
-            .wait()
-            .map_err(anyhow::Error::from_boxed)
-            .with_context(|| format!("publishing on {}", self.fault.key_expr()))
+        self.put(&self.fault, json)
     }
 }
 

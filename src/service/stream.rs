@@ -2,6 +2,7 @@
 //! whichever worker runs it), its counters and the status answer.
 
 use std::collections::{BTreeMap, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Instant;
 
@@ -49,6 +50,10 @@ pub struct Counts {
     pub fault_events: u64,
     /// Estimates or fault events the sink failed to publish.
     pub publish_errors: u64,
+    /// Times the stream started over because `t` jumped back (`on_time_reset: restart`).
+    pub time_resets: u64,
+    /// Accepted measurements dropped unestimated at shutdown (drain timeout passed).
+    pub dropped: u64,
 }
 
 /// Daemon-wide counts, in every status answer.
@@ -58,12 +63,76 @@ pub struct DaemonCounts {
     pub streams: usize,
     /// The stream limit.
     pub max_streams: usize,
-    /// Distinct stream ids refused because of the limit (counted up to 65536 ids).
+    /// Distinct stream ids refused because of the limit (exact up to 200 000 ids, then it
+    /// stops growing; `refused_samples` always counts).
     pub refused_streams: u64,
     /// Samples of refused streams.
     pub refused_samples: u64,
     /// Samples on a key whose stream chunk is not a valid stream id (`bad_key`).
     pub bad_key: u64,
+    /// Streams evicted after `idle_timeout_ms` without an accepted sample.
+    pub evicted_streams: u64,
+}
+
+/// Sums of stream counts over the daemon's life (evicted streams included).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Totals {
+    /// Measurements accepted.
+    pub accepted: u64,
+    /// Estimates published.
+    pub estimates: u64,
+    /// Samples of streams with state rejected, all reasons.
+    pub rejected: u64,
+    /// Window fits run.
+    pub fits: u64,
+    /// Window fits skipped (newest window won).
+    pub skipped_fits: u64,
+    /// Fits that failed or did not converge.
+    pub failed_fits: u64,
+    /// Estimates or fault events the sink failed to publish.
+    pub publish_errors: u64,
+    /// Streams started over because `t` jumped back.
+    pub time_resets: u64,
+    /// Accepted measurements dropped unestimated at shutdown.
+    pub dropped: u64,
+}
+
+impl Totals {
+    /// Adds one stream's counts.
+    pub fn add(&mut self, c: &Counts) {
+        self.accepted += c.accepted;
+        self.estimates += c.estimates;
+        self.rejected += c.rejected.values().sum::<u64>();
+        self.fits += c.fits;
+        self.skipped_fits += c.skipped_fits;
+        self.failed_fits += c.failed_fits;
+        self.publish_errors += c.publish_errors;
+        self.time_resets += c.time_resets;
+        self.dropped += c.dropped;
+    }
+}
+
+/// The answer to `<prefix>/status`: the daemon as a whole.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DaemonStatus {
+    /// The key prefix.
+    pub prefix: String,
+    /// The daemon's Zenoh session id (changes at every start).
+    pub zid: String,
+    /// Seconds since the daemon started.
+    pub uptime_s: f64,
+    /// The model's name.
+    pub model: String,
+    /// The window length N.
+    pub window: usize,
+    /// Fit workers.
+    pub workers: usize,
+    /// Idle time after which a stream is evicted, ms (null = never).
+    pub idle_timeout_ms: Option<u64>,
+    /// Streams, limit, refusals, evictions.
+    pub daemon: DaemonCounts,
+    /// Sums over every stream the daemon had.
+    pub totals: Totals,
 }
 
 /// The answer to `<prefix>/<stream>/status`.
@@ -100,13 +169,23 @@ pub(crate) struct Stats {
     pub fit_micros: u64,
     pub fault_events: u64,
     pub publish_errors: u64,
+    pub time_resets: u64,
+    pub dropped: u64,
     pub last_estimate: Option<Estimate>,
 }
 
+/// A unit of a stream's work, run in order by its worker.
+pub(crate) enum Job {
+    /// An accepted measurement, paired with its input.
+    Sample(Ready),
+    /// Start over with this fresh estimator (the stream's clock went back); `seq` continues.
+    Reset(Box<Estimator>),
+}
+
 /// The queue between the receiver and the workers.
-#[derive(Debug, Default)]
+#[derive(Default)]
 pub(crate) struct WorkQueue {
-    pub jobs: VecDeque<Ready>,
+    pub jobs: VecDeque<Job>,
     /// Whether a driver task owns the stream (queued for or running on a worker).
     pub busy: bool,
 }
@@ -118,6 +197,8 @@ pub(crate) struct Engine {
     /// The last fault decision published or started from: (active, deviating parameters).
     pub fault: (bool, Vec<String>),
     pub last_publish_error: Option<Instant>,
+    /// Added to the estimator's `seq`: the measurements of the stream before its last reset.
+    pub seq_base: u64,
 }
 
 /// A stream, shared by the receiver, the workers and the status queryable.
@@ -143,6 +224,7 @@ impl StreamShared {
                 sink: None,
                 fault: (false, vec![]),
                 last_publish_error: None,
+                seq_base: 0,
             }),
             stats: Mutex::new(Stats::default()),
         }
@@ -156,40 +238,30 @@ impl StreamShared {
     /// The status answer.
     pub fn status(&self, daemon: DaemonCounts) -> StreamStatus {
         let s = lock(&self.stats);
-        let rejected = Reason::ALL
-            .iter()
-            .map(|r| (r.key().to_string(), s.rejected.get(r).copied().unwrap_or(0)))
-            .collect();
         StreamStatus {
             stream: self.name.clone(),
             model: self.model.name.clone(),
             window: self.window,
             last_t: s.last_t,
-            counts: Counts {
-                accepted: s.accepted,
-                estimates: s.estimates,
-                pending: s.accepted.saturating_sub(s.estimates),
-                inputs: s.inputs,
-                input_held: s.input_held,
-                rejected,
-                fits: s.fits,
-                skipped_fits: s.skipped_fits,
-                failed_fits: s.failed_fits,
-                mean_fit_micros: (s.fits > 0).then(|| s.fit_micros as f64 / s.fits as f64),
-                fault_events: s.fault_events,
-                publish_errors: s.publish_errors,
-            },
+            counts: counts(&s),
             daemon,
             last_estimate: s.last_estimate.clone(),
         }
     }
 
-    /// Runs every queued measurement through the estimator and publishes the estimates.
-    /// When several are queued the fits have fallen behind: the newest window wins, the older
+    /// The stream's counts.
+    pub fn counts(&self) -> Counts {
+        counts(&lock(&self.stats))
+    }
+
+    /// Runs every queued job through the estimator and publishes the estimates. When several
+    /// measurements are queued the fits have fallen behind: the newest window wins, the older
     /// ones are stepped without a fit (cheap: the running filter only) and counted as skipped.
+    /// Once `abort` is set (shutdown past its drain timeout) the rest of the queue is dropped
+    /// and counted, so that only whole estimates are ever published.
     /// Returns the number of measurements processed. Runs on a blocking worker thread.
-    pub fn run_batch(&self, sink: &dyn Sink) -> usize {
-        let jobs: Vec<Ready> = {
+    pub fn run_batch(&self, sink: &dyn Sink, abort: &AtomicBool) -> usize {
+        let jobs: Vec<Job> = {
             let mut w = lock(&self.work);
             w.jobs.drain(..).collect()
         };
@@ -201,9 +273,29 @@ impl StreamShared {
                 Err(e) => error!(stream = %self.name, "cannot open the outputs: {e:#}"),
             }
         }
-        let n = jobs.len();
-        for (i, job) in jobs.into_iter().enumerate() {
-            let fit = i + 1 == n;
+        // Only the newest measurement of the batch is fitted.
+        let newest = jobs.iter().rposition(|j| matches!(j, Job::Sample(_)));
+        let mut done = 0;
+        let mut jobs = jobs.into_iter().enumerate();
+        while let Some((i, job)) = jobs.next() {
+            if abort.load(Ordering::Relaxed) {
+                let is_sample = |j: &Job| matches!(j, Job::Sample(_));
+                let left =
+                    usize::from(is_sample(&job)) + jobs.filter(|(_, j)| is_sample(j)).count();
+                lock(&self.stats).dropped += left as u64;
+                warn!(stream = %self.name, dropped = left, "shutdown: queued measurements dropped");
+                break;
+            }
+            let job = match job {
+                Job::Sample(job) => job,
+                Job::Reset(fresh) => {
+                    engine.seq_base += engine.estimator.accepted();
+                    engine.estimator = *fresh;
+                    continue;
+                }
+            };
+            done += 1;
+            let fit = Some(i) == newest;
             let failed_before = engine.estimator.failed_fits();
             let result = engine.estimator.step(job.t, &job.u, &job.y, fit);
             let mut estimate = match result {
@@ -217,6 +309,7 @@ impl StreamShared {
                     continue;
                 }
             };
+            estimate.seq += engine.seq_base;
             estimate.input_held = job.held;
             let fault_event = self.fault_change(engine, &estimate);
             let mut errors = 0;
@@ -252,7 +345,7 @@ impl StreamShared {
             s.fault_events += fault_event.is_some() as u64;
             s.last_estimate = Some(estimate);
         }
-        n
+        done
     }
 
     /// The fault event to publish, when the decision (active, or the deviating set) changed.
@@ -291,6 +384,30 @@ impl StreamShared {
             active: e.fault.active,
             parameters,
         })
+    }
+}
+
+/// Counts from the stats.
+fn counts(s: &Stats) -> Counts {
+    let rejected = Reason::ALL
+        .iter()
+        .map(|r| (r.key().to_string(), s.rejected.get(r).copied().unwrap_or(0)))
+        .collect();
+    Counts {
+        accepted: s.accepted,
+        estimates: s.estimates,
+        pending: s.accepted.saturating_sub(s.estimates + s.dropped),
+        inputs: s.inputs,
+        input_held: s.input_held,
+        rejected,
+        fits: s.fits,
+        skipped_fits: s.skipped_fits,
+        failed_fits: s.failed_fits,
+        mean_fit_micros: (s.fits > 0).then(|| s.fit_micros as f64 / s.fits as f64),
+        fault_events: s.fault_events,
+        publish_errors: s.publish_errors,
+        time_resets: s.time_resets,
+        dropped: s.dropped,
     }
 }
 

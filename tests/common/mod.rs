@@ -291,3 +291,61 @@ pub fn assert_same_estimates(got: &[Estimate], want: &[Estimate], tol: f64) {
         }
     }
 }
+
+/// The daemon's own status (`kfml/status`); panics unless exactly one daemon answers.
+pub async fn daemon_status(session: &zenoh::Session) -> kfml::service::stream::DaemonStatus {
+    try_daemon_status(session)
+        .await
+        .expect("one daemon status reply")
+}
+
+/// The daemon's own status, None when no daemon answered within 2 s.
+pub async fn try_daemon_status(
+    session: &zenoh::Session,
+) -> Option<kfml::service::stream::DaemonStatus> {
+    let replies = get(session, "kfml/status").await;
+    match replies.as_slice() {
+        [] | [Err(_)] => None,
+        [Ok(text)] => Some(serde_json::from_str(text).expect("status JSON")),
+        _ => panic!("one daemon status reply expected: {replies:?}"),
+    }
+}
+
+/// Polls the daemon's status until `done` holds (panics after `timeout`, with the last one).
+pub async fn wait_daemon(
+    session: &zenoh::Session,
+    timeout: Duration,
+    done: impl Fn(&kfml::service::stream::DaemonStatus) -> bool,
+) -> kfml::service::stream::DaemonStatus {
+    let start = Instant::now();
+    loop {
+        let s = try_daemon_status(session).await;
+        if let Some(s) = s.as_ref().filter(|s| done(s)) {
+            return s.clone();
+        }
+        assert!(
+            start.elapsed() < timeout,
+            "daemon status not as expected after {timeout:?}: {s:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// A field of `/proc/<pid>/status` in kB (e.g. `VmHWM`, the peak resident set).
+pub fn proc_status_kb(pid: u32, field: &str) -> u64 {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc status");
+    text.lines()
+        .find_map(|l| l.strip_prefix(&format!("{field}:")))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or_else(|| panic!("no {field} in /proc/{pid}/status"))
+}
+
+/// A measurement payload with its input, `{"t", "y", "u"}` (needs no input sample).
+pub fn measurement_with_u(t: f64, y: &[f64], u: &[f64]) -> String {
+    serde_json::to_string(&kfml::wire::MeasurementSample {
+        t,
+        y: y.to_vec(),
+        u: Some(u.to_vec()),
+    })
+    .unwrap()
+}
