@@ -68,33 +68,12 @@ impl DaemonProc {
     /// Starts `kfml serve -c config/kfml.json -l tcp/127.0.0.1:<port>` plus `extra`.
     pub fn spawn(extra: &[&str]) -> DaemonProc {
         let port = free_port();
-        let mut child = Command::new(kfml_bin())
-            .arg("serve")
-            .arg("-c")
-            .arg(repo("config/kfml.json"))
-            .args(["-l", &format!("tcp/127.0.0.1:{port}")])
-            .arg("--no-multicast-scouting")
-            .args(extra)
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("spawn kfml serve");
-        let stderr = Arc::new(Mutex::new(String::new()));
-        let pipe = child.stderr.take().expect("stderr piped");
-        let sink = stderr.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(pipe).lines().map_while(Result::ok) {
-                let mut s = sink.lock().unwrap();
-                s.push_str(&line);
-                s.push('\n');
-            }
-        });
-        DaemonProc {
-            child,
-            port,
-            stderr,
-        }
+        let listen = format!("tcp/127.0.0.1:{port}");
+        let args: Vec<&str> = ["-l", listen.as_str()]
+            .into_iter()
+            .chain(extra.iter().copied())
+            .collect();
+        DaemonProc::spawn_with(port, &args)
     }
 
     /// Sends SIGTERM.
@@ -348,4 +327,56 @@ pub fn measurement_with_u(t: f64, y: &[f64], u: &[f64]) -> String {
         u: Some(u.to_vec()),
     })
     .unwrap()
+}
+
+impl DaemonProc {
+    /// Starts `kfml serve -c config/kfml.json --no-multicast-scouting` plus `args` (which give
+    /// the endpoints); `port` is recorded as the daemon's port.
+    pub fn spawn_with(port: u16, args: &[&str]) -> DaemonProc {
+        let mut child = Command::new(kfml_bin())
+            .arg("serve")
+            .arg("-c")
+            .arg(repo("config/kfml.json"))
+            .arg("--no-multicast-scouting")
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn kfml serve");
+        let stderr = Arc::new(Mutex::new(String::new()));
+        let pipe = child.stderr.take().expect("stderr piped");
+        let sink = stderr.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(pipe).lines().map_while(Result::ok) {
+                let mut s = sink.lock().unwrap();
+                s.push_str(&line);
+                s.push('\n');
+            }
+        });
+        DaemonProc {
+            child,
+            port,
+            stderr,
+        }
+    }
+
+    /// SIGKILL, and waits for the process to be gone.
+    pub fn sigkill(&mut self) {
+        self.child.kill().expect("kill");
+        self.child.wait().expect("wait");
+    }
+}
+
+/// A session of `mode` ("peer" or "client") that connects to 127.0.0.1:`port`, no multicast.
+pub async fn open_mode(mode: &str, connect: Option<u16>, listen: Option<u16>) -> zenoh::Session {
+    let mut args = ZenohArgs::loopback(listen, connect);
+    args.mode = Some(if mode == "client" {
+        kfml::zenoh_args::Mode::Client
+    } else {
+        kfml::zenoh_args::Mode::Peer
+    });
+    zenoh::open(args.to_config().unwrap())
+        .await
+        .expect("open a Zenoh session")
 }
