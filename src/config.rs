@@ -617,7 +617,7 @@ mod tests {
         let e = ServeConfig::from_args(&args(&["-c", &cfg, "--prefix", "kfml/*"])).unwrap_err();
         let msg = format!("{e:#}");
         assert!(msg.contains("--prefix"), "{msg}");
-        let e = ServeConfig::from_args(&args(&["-c", &cfg, "--time-reset-s", "-1"])).unwrap_err();
+        let e = ServeConfig::from_args(&args(&["-c", &cfg, "--time-reset-s", "0"])).unwrap_err();
         let msg = format!("{e:#}");
         assert!(msg.contains("--time-reset-s"), "{msg}");
         let c = ServeConfig::from_args(&args(&[

@@ -42,7 +42,7 @@ enum Command {
     },
     /// Run the daemon: estimates for every stream published on <prefix>/<stream>/input and
     /// <prefix>/<stream>/measurement (SIGINT/SIGTERM stops it cleanly).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Daemon and simulator over Zenoh on loopback in one process; prints the estimates, a
     /// summary, and writes them as JSON lines.
     Demo(DemoArgs),

@@ -173,7 +173,7 @@ async fn sigterm_under_load(extra: &[&str]) -> (u64, u64, u64, Duration) {
     let published = final_count(&logs, "published");
     let dropped = final_count(&logs, "dropped");
 
-    let raw = raw.lock().unwrap();
+    let raw = raw.lock().unwrap().clone();
     let mut seqs: BTreeMap<String, Vec<u64>> = BTreeMap::new();
     for (i, bytes) in raw.iter().enumerate() {
         let e: kfml::wire::Estimate = serde_json::from_slice(bytes).unwrap_or_else(|err| {
