@@ -139,7 +139,10 @@ async fn only_sessions_with_credentials_get_in() {
         "the intruder got answers: {intruder_status:?}"
     );
     let d = daemon_status(&observer).await;
-    assert_eq!(d.daemon.streams, 1, "only robot-1 reached the daemon: {d:?}");
+    assert_eq!(
+        d.daemon.streams, 1,
+        "only robot-1 reached the daemon: {d:?}"
+    );
     assert_eq!(d.totals.accepted + d.daemon.refused_samples, 40);
     assert!(
         leaked.lock().unwrap().is_empty(),
