@@ -68,33 +68,12 @@ impl DaemonProc {
     /// Starts `kfml serve -c config/kfml.json -l tcp/127.0.0.1:<port>` plus `extra`.
     pub fn spawn(extra: &[&str]) -> DaemonProc {
         let port = free_port();
-        let mut child = Command::new(kfml_bin())
-            .arg("serve")
-            .arg("-c")
-            .arg(repo("config/kfml.json"))
-            .args(["-l", &format!("tcp/127.0.0.1:{port}")])
-            .arg("--no-multicast-scouting")
-            .args(extra)
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("spawn kfml serve");
-        let stderr = Arc::new(Mutex::new(String::new()));
-        let pipe = child.stderr.take().expect("stderr piped");
-        let sink = stderr.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(pipe).lines().map_while(Result::ok) {
-                let mut s = sink.lock().unwrap();
-                s.push_str(&line);
-                s.push('\n');
-            }
-        });
-        DaemonProc {
-            child,
-            port,
-            stderr,
-        }
+        let listen = format!("tcp/127.0.0.1:{port}");
+        let args: Vec<&str> = ["-l", listen.as_str()]
+            .into_iter()
+            .chain(extra.iter().copied())
+            .collect();
+        DaemonProc::spawn_with(port, &args)
     }
 
     /// Sends SIGTERM.
@@ -290,4 +269,114 @@ pub fn assert_same_estimates(got: &[Estimate], want: &[Estimate], tol: f64) {
             panic!("estimate seq {} (t = {}) differs: {e}", w.seq, w.t);
         }
     }
+}
+
+/// The daemon's own status (`kfml/status`); panics unless exactly one daemon answers.
+pub async fn daemon_status(session: &zenoh::Session) -> kfml::service::stream::DaemonStatus {
+    try_daemon_status(session)
+        .await
+        .expect("one daemon status reply")
+}
+
+/// The daemon's own status, None when no daemon answered within 2 s.
+pub async fn try_daemon_status(
+    session: &zenoh::Session,
+) -> Option<kfml::service::stream::DaemonStatus> {
+    let replies = get(session, "kfml/status").await;
+    match replies.as_slice() {
+        [] | [Err(_)] => None,
+        [Ok(text)] => Some(serde_json::from_str(text).expect("status JSON")),
+        _ => panic!("one daemon status reply expected: {replies:?}"),
+    }
+}
+
+/// Polls the daemon's status until `done` holds (panics after `timeout`, with the last one).
+pub async fn wait_daemon(
+    session: &zenoh::Session,
+    timeout: Duration,
+    done: impl Fn(&kfml::service::stream::DaemonStatus) -> bool,
+) -> kfml::service::stream::DaemonStatus {
+    let start = Instant::now();
+    loop {
+        let s = try_daemon_status(session).await;
+        if let Some(s) = s.as_ref().filter(|s| done(s)) {
+            return s.clone();
+        }
+        assert!(
+            start.elapsed() < timeout,
+            "daemon status not as expected after {timeout:?}: {s:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// A field of `/proc/<pid>/status` in kB (e.g. `VmHWM`, the peak resident set).
+pub fn proc_status_kb(pid: u32, field: &str) -> u64 {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc status");
+    text.lines()
+        .find_map(|l| l.strip_prefix(&format!("{field}:")))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or_else(|| panic!("no {field} in /proc/{pid}/status"))
+}
+
+/// A measurement payload with its input, `{"t", "y", "u"}` (needs no input sample).
+pub fn measurement_with_u(t: f64, y: &[f64], u: &[f64]) -> String {
+    serde_json::to_string(&kfml::wire::MeasurementSample {
+        t,
+        y: y.to_vec(),
+        u: Some(u.to_vec()),
+    })
+    .unwrap()
+}
+
+impl DaemonProc {
+    /// Starts `kfml serve -c config/kfml.json --no-multicast-scouting` plus `args` (which give
+    /// the endpoints); `port` is recorded as the daemon's port.
+    pub fn spawn_with(port: u16, args: &[&str]) -> DaemonProc {
+        let mut child = Command::new(kfml_bin())
+            .arg("serve")
+            .arg("-c")
+            .arg(repo("config/kfml.json"))
+            .arg("--no-multicast-scouting")
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn kfml serve");
+        let stderr = Arc::new(Mutex::new(String::new()));
+        let pipe = child.stderr.take().expect("stderr piped");
+        let sink = stderr.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(pipe).lines().map_while(Result::ok) {
+                let mut s = sink.lock().unwrap();
+                s.push_str(&line);
+                s.push('\n');
+            }
+        });
+        DaemonProc {
+            child,
+            port,
+            stderr,
+        }
+    }
+
+    /// SIGKILL, and waits for the process to be gone.
+    pub fn sigkill(&mut self) {
+        self.child.kill().expect("kill");
+        self.child.wait().expect("wait");
+    }
+}
+
+/// A session of `mode` ("peer" or "client") that connects to 127.0.0.1:`port`, no multicast.
+pub async fn open_mode(mode: &str, connect: Option<u16>, listen: Option<u16>) -> zenoh::Session {
+    let mut args = ZenohArgs::loopback(listen, connect);
+    args.mode = Some(if mode == "client" {
+        kfml::zenoh_args::Mode::Client
+    } else {
+        kfml::zenoh_args::Mode::Peer
+    });
+    zenoh::open(args.to_config().unwrap())
+        .await
+        .expect("open a Zenoh session")
 }
