@@ -18,6 +18,9 @@
 //! - `max_queue` — accepted measurements waiting per stream beyond which new ones are refused
 //!   as `queue_full` (default 100000);
 //! - `workers` — fit workers, 0 = one per core (default 0);
+//! - `catch_up_ms` — when a stream's fits fall behind, a queued measurement that has waited
+//!   less than this is still fitted; older ones are stepped without a fit when newer ones wait
+//!   (the newest window wins) (default 1000);
 //! - `drain_timeout_ms` — at shutdown, how long queued and in-flight fits may take to finish
 //!   and publish; what is left then is dropped and counted (default 1000, so that `kfml serve`
 //!   exits within 2 s of SIGTERM);
@@ -65,6 +68,8 @@ pub const DEFAULT_INPUT_WAIT_MS: u64 = 100;
 pub const DEFAULT_MAX_PAYLOAD_BYTES: usize = 64 * 1024;
 /// Default `max_queue`.
 pub const DEFAULT_MAX_QUEUE: usize = 100_000;
+/// Default `catch_up_ms`.
+pub const DEFAULT_CATCH_UP_MS: u64 = 1000;
 /// Default `drain_timeout_ms`.
 pub const DEFAULT_DRAIN_TIMEOUT_MS: u64 = 1000;
 /// Default `idle_timeout_ms` (10 minutes).
@@ -201,6 +206,8 @@ pub struct ConfigFile {
     pub max_queue: Option<usize>,
     /// Fit workers (0 = one per core).
     pub workers: Option<usize>,
+    /// How long a queued measurement may wait and still be fitted, ms.
+    pub catch_up_ms: Option<u64>,
     /// Time allowed at shutdown for in-flight fits, ms.
     pub drain_timeout_ms: Option<u64>,
     /// Idle time after which a stream is evicted, ms (0 = never).
@@ -259,6 +266,10 @@ pub struct ServeArgs {
     /// Fit workers (0 = one per core).
     #[arg(long)]
     pub workers: Option<usize>,
+    /// A queued measurement that has waited less than this (ms) is still fitted when the fits
+    /// fall behind; older ones are not (the newest window wins).
+    #[arg(long)]
+    pub catch_up_ms: Option<u64>,
     /// At shutdown, how long (ms) queued and in-flight fits may take; the rest is dropped.
     #[arg(long)]
     pub drain_timeout_ms: Option<u64>,
@@ -320,6 +331,8 @@ pub struct ServeConfig {
     pub max_queue: usize,
     /// Fit workers (≥ 1).
     pub workers: usize,
+    /// How long a queued measurement may wait and still be fitted.
+    pub catch_up: Duration,
     /// Time allowed at shutdown for in-flight fits.
     pub drain_timeout: Duration,
     /// Idle time after which a stream is evicted (None = never).
@@ -350,6 +363,7 @@ impl ServeConfig {
             max_payload_bytes: DEFAULT_MAX_PAYLOAD_BYTES,
             max_queue: DEFAULT_MAX_QUEUE,
             workers: cores(),
+            catch_up: Duration::from_millis(DEFAULT_CATCH_UP_MS),
             drain_timeout: Duration::from_millis(DEFAULT_DRAIN_TIMEOUT_MS),
             idle_timeout: Some(Duration::from_millis(DEFAULT_IDLE_TIMEOUT_MS)),
             on_time_reset: OnTimeReset::default(),
@@ -408,6 +422,9 @@ impl ServeConfig {
         }
         if let Some(v) = args.workers.or(file.workers) {
             c.workers = if v == 0 { cores() } else { v };
+        }
+        if let Some(v) = args.catch_up_ms.or(file.catch_up_ms) {
+            c.catch_up = Duration::from_millis(v);
         }
         if let Some(v) = args.drain_timeout_ms.or(file.drain_timeout_ms) {
             c.drain_timeout = Duration::from_millis(v);

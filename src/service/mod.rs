@@ -668,7 +668,11 @@ impl Receiver {
             }
             return false;
         }
-        let shared = Arc::new(StreamShared::new(id, self.new_estimator(id)));
+        let shared = Arc::new(StreamShared::new(
+            id,
+            self.new_estimator(id),
+            self.config.catch_up,
+        ));
         let pairing = self.new_pairing();
         self.registry
             .streams
@@ -709,7 +713,9 @@ impl Receiver {
         }
         let start = {
             let mut w = lock(&s.shared.work);
-            w.jobs.extend(self.ready.drain(..).map(Job::Sample));
+            let now = Instant::now();
+            w.jobs
+                .extend(self.ready.drain(..).map(|r| Job::Sample(r, now)));
             !std::mem::replace(&mut w.busy, true)
         };
         if start {

@@ -4,7 +4,7 @@
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use indexmap::IndexMap;
 use serde::{Deserialize, Serialize};
@@ -180,8 +180,8 @@ pub(crate) struct Stats {
 
 /// A unit of a stream's work, run in order by its worker.
 pub(crate) enum Job {
-    /// An accepted measurement, paired with its input.
-    Sample(Ready),
+    /// An accepted measurement, paired with its input, and when it was queued.
+    Sample(Ready, Instant),
     /// Start over with this fresh estimator (the stream's clock went back); `seq` continues.
     Reset(Box<Estimator>),
 }
@@ -208,6 +208,8 @@ pub(crate) struct Engine {
 /// A stream, shared by the receiver, the workers and the status queryable.
 pub(crate) struct StreamShared {
     pub name: String,
+    /// How long a queued measurement may wait and still be fitted.
+    pub catch_up: Duration,
     pub model: Arc<Model>,
     pub window: usize,
     pub work: Mutex<WorkQueue>,
@@ -217,9 +219,10 @@ pub(crate) struct StreamShared {
 
 impl StreamShared {
     /// A new stream with a fresh estimator.
-    pub fn new(name: &str, estimator: Estimator) -> StreamShared {
+    pub fn new(name: &str, estimator: Estimator, catch_up: Duration) -> StreamShared {
         StreamShared {
             name: name.to_string(),
+            catch_up,
             model: estimator.model().clone(),
             window: estimator.config().window,
             work: Mutex::new(WorkQueue::default()),
@@ -259,8 +262,10 @@ impl StreamShared {
     }
 
     /// Runs every queued job through the estimator and publishes the estimates. When several
-    /// measurements are queued the fits have fallen behind: the newest window wins, the older
-    /// ones are stepped without a fit (cheap: the running filter only) and counted as skipped.
+    /// measurements are queued the fits have fallen behind: the older ones are still fitted
+    /// while they have waited less than `catch_up` (a burst, a slow cold fit), else the newest
+    /// window wins: they are stepped without a fit (cheap: the running filter only) and counted
+    /// as skipped.
     /// Once `abort` is set (shutdown past its drain timeout) the rest of the queue is dropped
     /// and counted, so that only whole estimates are ever published.
     /// Returns the number of measurements processed. Runs on a blocking worker thread.
@@ -278,20 +283,20 @@ impl StreamShared {
             }
         }
         // Only the newest measurement of the batch is fitted.
-        let newest = jobs.iter().rposition(|j| matches!(j, Job::Sample(_)));
+        let newest = jobs.iter().rposition(|j| matches!(j, Job::Sample(..)));
         let mut done = 0;
         let mut jobs = jobs.into_iter().enumerate();
         while let Some((i, job)) = jobs.next() {
             if abort.load(Ordering::Relaxed) {
-                let is_sample = |j: &Job| matches!(j, Job::Sample(_));
+                let is_sample = |j: &Job| matches!(j, Job::Sample(..));
                 let left =
                     usize::from(is_sample(&job)) + jobs.filter(|(_, j)| is_sample(j)).count();
                 lock(&self.stats).dropped += left as u64;
                 warn!(stream = %self.name, dropped = left, "shutdown: queued measurements dropped");
                 break;
             }
-            let job = match job {
-                Job::Sample(job) => job,
+            let (job, queued) = match job {
+                Job::Sample(job, queued) => (job, queued),
                 Job::Reset(fresh) => {
                     engine.seq_base += engine.estimator.accepted();
                     engine.estimator = *fresh;
@@ -299,7 +304,7 @@ impl StreamShared {
                 }
             };
             done += 1;
-            let fit = Some(i) == newest;
+            let fit = Some(i) == newest || queued.elapsed() < self.catch_up;
             let failed_before = engine.estimator.failed_fits();
             let resets_before = engine.estimator.window_resets();
             let result = engine.estimator.step(job.t, &job.u, &job.y, fit);
