@@ -90,6 +90,24 @@ impl Discrete {
     }
 }
 
+/// Largest 1-norm of an exponent accepted by [`expm`] (far beyond any physical dt·|λ|).
+pub const MAX_EXPONENT_NORM: f64 = 1e15;
+
+/// e^M, or all NaN when M is non-finite or its 1-norm exceeds [`MAX_EXPONENT_NORM`].
+///
+/// nalgebra's scaling and squaring picks its number of squarings from norms of powers of M up to
+/// M⁸: when those overflow (an entry ≳ 1e38, e.g. an optimiser's line search stepping to a huge
+/// p = e^z in a model whose A depends on p) the count becomes 2⁶⁴, a hang. NaN marks the
+/// candidate infeasible for the callers instead.
+fn expm(m: &DMatrix<f64>) -> DMatrix<f64> {
+    let norm = m.column_iter().map(|c| c.abs().sum()).fold(0.0, f64::max);
+    if norm.is_finite() && norm <= MAX_EXPONENT_NORM {
+        m.exp()
+    } else {
+        DMatrix::from_element(m.nrows(), m.ncols(), f64::NAN)
+    }
+}
+
 /// Φ, Γ and the first-order-hold Λ from one exponential of [[A, B, 0], [0, 0, I/dt], [0, 0, 0]]·dt.
 pub fn phi_gamma_lambda(
     a: &DMatrix<f64>,
@@ -102,7 +120,7 @@ pub fn phi_gamma_lambda(
     aug.view_mut((0, 0), (n, n)).copy_from(&(a * dt));
     aug.view_mut((0, n), (n, m)).copy_from(&(b * dt));
     aug.view_mut((n, n + m), (m, m)).fill_with_identity();
-    let e = aug.exp();
+    let e = expm(&aug);
     (
         e.view((0, 0), (n, n)).into_owned(),
         e.view((0, n), (n, m)).into_owned(),
@@ -117,7 +135,7 @@ pub fn van_loan(a: &DMatrix<f64>, qc: &DMatrix<f64>, dt: f64) -> DMatrix<f64> {
     f.view_mut((0, 0), (n, n)).copy_from(&(-a * dt));
     f.view_mut((0, n), (n, n)).copy_from(&(qc * dt));
     f.view_mut((n, n), (n, n)).copy_from(&(a.transpose() * dt));
-    let e = f.exp();
+    let e = expm(&f);
     let f12 = e.view((0, n), (n, n));
     let f22 = e.view((n, n), (n, n));
     let qd = f22.transpose() * f12;
@@ -281,6 +299,20 @@ impl Discretizer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn non_finite_a_gives_nan_not_a_hang() {
+        let a = DMatrix::from_row_slice(2, 2, &[-1.0, 0.0, 0.0, f64::NEG_INFINITY]);
+        let b = DMatrix::from_element(2, 1, 1.0);
+        let (phi, gamma, _) = phi_gamma_lambda(&a, &b, 0.1);
+        assert!(phi.iter().all(|v| v.is_nan()) && gamma.iter().all(|v| v.is_nan()));
+        let qd = van_loan(&a, &DMatrix::identity(2, 2), 0.1);
+        assert!(qd.iter().all(|v| v.is_nan()));
+        // Finite but huge: A⁸'s norm overflows inside the exponential's step count.
+        let a = DMatrix::from_row_slice(2, 2, &[-1.0, 0.0, 0.0, -1e200]);
+        let (phi, _, _) = phi_gamma_lambda(&a, &b, 0.1);
+        assert!(phi.iter().all(|v| v.is_nan()));
+    }
     use crate::model::Model;
     use crate::testdata::json_matrix;
 
