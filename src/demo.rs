@@ -7,7 +7,8 @@
 //! events and truth. It prints one line per simulated second and a summary (detection times,
 //! estimates before the fault and at the end against the truth, fits and their mean time), and
 //! writes what it received as JSON lines: `<out>/estimates.jsonl`, `<out>/truth.jsonl`,
-//! `<out>/faults.jsonl`.
+//! `<out>/faults.jsonl`, the simulated data as `<out>/data.csv`, and the figures of
+//! [`crate::report`] (`parameters.svg`, `state-error.svg`, `outputs.svg`, `fault-timeline.svg`).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -59,7 +60,7 @@ pub struct DemoArgs {
     /// Measurements the simulator may be ahead of the estimates (default 1 at --speed 0).
     #[arg(long, value_name = "K")]
     pub in_flight: Option<usize>,
-    /// Directory for estimates.jsonl, truth.jsonl and faults.jsonl.
+    /// Directory for estimates.jsonl, truth.jsonl, faults.jsonl, data.csv and the SVG figures.
     #[arg(long, default_value = "out")]
     pub out: PathBuf,
     /// Print no per-second lines, only the summary.
@@ -384,15 +385,34 @@ pub async fn run(opts: DemoOptions) -> Result<DemoSummary> {
     )?;
     let n_truth = write_lines(&opts.out.join("truth.jsonl"), got.truth.into_iter())?;
     let n_faults = write_lines(&opts.out.join("faults.jsonl"), got.faults.into_iter())?;
+    let data_path = opts.out.join("data.csv");
+    std::fs::write(&data_path, crate::data::write_csv(&data, &model))
+        .with_context(|| format!("cannot write {}", data_path.display()))?;
     let estimates: Vec<Estimate> = got.estimates.into_iter().map(|(e, _)| e).collect();
+    let figures = crate::report::write_figures(
+        &crate::report::ReportInputs {
+            estimates: estimates.clone(),
+            truth: crate::report::TruthSeries::from_data(&data, &model),
+            model: Some(model.clone()),
+            data: Some(data.clone()),
+        },
+        &opts.out,
+    )?;
     let summary = summarise(&model, &data, estimates, report.samples, elapsed);
     print_summary(&model, &data, &summary, daemon_report.skipped_fits);
     println!(
-        "written: {} ({n_est} lines), {} ({n_truth}), {} ({n_faults})",
+        "written: {} ({n_est} lines), {} ({n_truth}), {} ({n_faults}), {}",
         opts.out.join("estimates.jsonl").display(),
         opts.out.join("truth.jsonl").display(),
         opts.out.join("faults.jsonl").display(),
+        data_path.display(),
     );
+    let svgs: Vec<String> = figures
+        .iter()
+        .filter(|f| f.skipped.is_none())
+        .map(|f| f.path.display().to_string())
+        .collect();
+    println!("figures: {}", svgs.join(", "));
     Ok(summary)
 }
 

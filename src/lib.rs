@@ -29,8 +29,9 @@
 //! The shell around it: [`io`] (loading files), [`cli`] and [`config`] (flags and the daemon's
 //! config file), [`zenoh_args`] (the Zenoh flags → one `zenoh::Config`), [`service`] (the
 //! daemon: intake, input pairing, fit workers, publishing, status), [`simpub`] (publishing
-//! simulated streams, shared by `sim-publisher` and the demo), [`demo`], [`eval`] and the `kfml`
-//! binary.
+//! simulated streams, shared by `sim-publisher` and the demo), [`demo`], [`eval`], [`check`]
+//! (`kfml check`: a model file's matrices and discretisation), [`report`] (`kfml report`: SVG
+//! figures of a run) and the `kfml` binary.
 //!
 //! ## The paper's equations and where they are implemented
 //!
@@ -54,6 +55,7 @@
 // evaluation), and index loops over matrix dimensions read like the equations they implement.
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
 
+pub mod check;
 pub mod cli;
 pub mod config;
 pub mod data;
@@ -68,6 +70,7 @@ pub mod io;
 pub mod kernel;
 pub mod likelihood;
 pub mod model;
+pub mod report;
 pub mod service;
 pub mod sim;
 pub mod simpub;

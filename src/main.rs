@@ -8,7 +8,7 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use kfml::cli::EstimatorArgs;
+use kfml::cli::{init_logging, EstimatorArgs, LogFormat};
 use kfml::config::{ServeArgs, ServeConfig};
 use kfml::demo::DemoArgs;
 use kfml::estimator::{Estimator, EstimatorConfig};
@@ -21,6 +21,9 @@ use kfml::io::{load_data, load_model, load_scenario};
     about = "Online parametric fault diagnosis with the KF-ML method, over Zenoh"
 )]
 struct Cli {
+    /// Log lines on stderr: `text` or `json` (one object per line, for log shippers).
+    #[arg(long, value_enum, global = true, default_value = "text")]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
 }
@@ -61,6 +64,12 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Validate a model file; print its dimensions and matrices at the nominal parameters and
+    /// its exact discretisation at --dt.
+    Check(kfml::check::CheckArgs),
+    /// SVG figures of a run (parameters with ±2 std bands, state errors, outputs, fault
+    /// timeline) from its estimates, truth, model and data.
+    Report(kfml::report::ReportArgs),
 }
 
 /// Why a command failed: the exit code follows (2 for usage or configuration, 1 at run time).
@@ -88,17 +97,6 @@ fn usage<T>(r: Result<T>) -> Result<T, Failure> {
     r.map_err(Failure::Usage)
 }
 
-/// Starts logging to stderr (RUST_LOG, default `info` for kfml, `warn` for the rest).
-fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,kfml=info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
-}
-
 /// Runs `f` on a multi-thread tokio runtime (Zenoh needs one).
 fn block_on<F: std::future::Future<Output = Result<(), Failure>>>(f: F) -> Result<(), Failure> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -112,23 +110,20 @@ fn block_on<F: std::future::Future<Output = Result<(), Failure>>>(f: F) -> Resul
 }
 
 fn run(cli: Cli) -> Result<(), Failure> {
+    init_logging(cli.log_format, "warn,kfml=info");
     match cli.command {
         Command::Serve(args) => {
             let config = usage(ServeConfig::from_args(&args))?;
-            init_logging();
             block_on(async move {
                 kfml::service::run(config, kfml::service::shutdown_signal()).await?;
                 Ok(())
             })
         }
-        Command::Demo(args) => {
-            init_logging();
-            block_on(async move {
-                let opts = usage(args.options())?;
-                kfml::demo::run(opts).await?;
-                Ok(())
-            })
-        }
+        Command::Demo(args) => block_on(async move {
+            let opts = usage(args.options())?;
+            kfml::demo::run(opts).await?;
+            Ok(())
+        }),
         Command::Eval(args) => Ok(kfml::eval::run_cli(&args)?),
         Command::Fit {
             model,
@@ -154,6 +149,23 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 Some(path) => std::fs::write(&path, text)
                     .with_context(|| format!("cannot write {}", path.display()))?,
                 None => std::io::stdout().write_all(text.as_bytes())?,
+            }
+            Ok(())
+        }
+        Command::Check(args) => {
+            let origin = args.model.display().to_string();
+            let model = usage(load_model(&args.model))?;
+            let text = usage(kfml::check::report(&model, &origin, args.at, args.dt))?;
+            std::io::stdout().write_all(text.as_bytes())?;
+            Ok(())
+        }
+        Command::Report(args) => {
+            let inputs = usage(kfml::report::load(&args))?;
+            for f in kfml::report::write_figures(&inputs, &args.out)? {
+                match f.skipped {
+                    None => println!("written: {}", f.path.display()),
+                    Some(why) => println!("skipped: {} ({why})", f.path.display()),
+                }
             }
             Ok(())
         }

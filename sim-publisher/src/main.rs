@@ -56,6 +56,9 @@ struct Cli {
     /// Do not publish the truth.
     #[arg(long)]
     no_truth: bool,
+    /// Log lines on stderr: `text` or `json` (one object per line).
+    #[arg(long, value_enum, default_value = "text")]
+    log_format: kfml::cli::LogFormat,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -161,14 +164,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,sim_publisher=info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    kfml::cli::init_logging(cli.log_format, "warn,sim_publisher=info");
     let runtime = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
