@@ -262,6 +262,19 @@ fn range(values: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
     (lo - pad * span, hi + pad * span)
 }
 
+/// A y-axis tick label: scientific for small or large magnitudes (1e-5 is not "0.0").
+fn tick(v: f64) -> String {
+    let a = v.abs();
+    if a == 0.0 || (1e-2..1e5).contains(&a) {
+        format!("{v:.3}")
+            .trim_end_matches('0')
+            .trim_end_matches('.')
+            .to_string()
+    } else {
+        format!("{v:.1e}")
+    }
+}
+
 /// The runs of consecutive finite points (a line is broken where a value is missing).
 fn segments(points: impl Iterator<Item = (f64, f64)>) -> Vec<Vec<(f64, f64)>> {
     let mut out: Vec<Vec<(f64, f64)>> = vec![vec![]];
@@ -331,6 +344,7 @@ impl Panel {
                 .configure_mesh()
                 .x_desc("t [s]")
                 .y_desc(self.y_desc.as_str())
+                .y_label_formatter(&|v| tick(*v))
                 .max_light_lines(0)
                 .draw(),
         )?;
