@@ -71,7 +71,7 @@ pub enum InputPairing {
 }
 
 /// The estimator part of the config file.
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct EstimatorSettings {
     /// Window length N.
@@ -150,7 +150,7 @@ impl EstimatorSettings {
 }
 
 /// The config file, as written (`kfml serve -c FILE`).
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ConfigFile {
     /// Model file, relative to the config file's directory.
