@@ -320,6 +320,6 @@ mod tests {
         assert_eq!(num(0.0), "0");
         assert_eq!(num(1.5), "1.5");
         assert_eq!(num(1e-6), "1.00000e-6");
-        assert!(num(-1740.192_123_456).len() <= 13);
+        assert!(num(-1740.192123456).len() <= 13);
     }
 }

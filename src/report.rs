@@ -303,6 +303,11 @@ fn band_runs(pts: &[(f64, f64, f64)]) -> Vec<Vec<(f64, f64, f64)>> {
     out
 }
 
+/// A line series: label, colour, stroke width, points (NaN breaks the line).
+type Line = (String, RGBColor, u32, Vec<(f64, f64)>);
+/// A band series: label, colour, points (t, lo, hi).
+type Band = (String, RGBColor, Vec<(f64, f64, f64)>);
+
 /// A line chart panel: axis labels, lines, bands and vertical markers.
 struct Panel {
     caption: String,
@@ -310,9 +315,9 @@ struct Panel {
     x: (f64, f64),
     y: (f64, f64),
     /// (label, colour, width, points); points with NaN break the line.
-    lines: Vec<(String, RGBColor, u32, Vec<(f64, f64)>)>,
+    lines: Vec<Line>,
     /// (label, colour, points (t, lo, hi)) filled between lo and hi, clamped to the y range.
-    bands: Vec<(String, RGBColor, Vec<(f64, f64, f64)>)>,
+    bands: Vec<Band>,
     /// (label, time) red vertical lines.
     markers: Vec<(String, f64)>,
 }

@@ -65,5 +65,13 @@ fn demo_case_b_writes_estimates_and_truth() {
     };
     assert_eq!(lines("estimates.jsonl"), 315);
     assert_eq!(lines("truth.jsonl"), 315);
+    assert_eq!(lines("data.csv"), 316);
+    for fig in ["parameters", "state-error", "outputs", "fault-timeline"] {
+        let svg = std::fs::read_to_string(dir.join(format!("{fig}.svg"))).unwrap();
+        assert!(
+            svg.starts_with("<svg") && svg.contains("t [s]"),
+            "{fig}.svg"
+        );
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

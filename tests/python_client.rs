@@ -60,7 +60,12 @@ fn python() -> PathBuf {
         "-c",
         "import importlib.metadata as m; print(m.version('eclipse-zenoh'))",
     ]));
-    assert_eq!(version.trim(), ZENOH_PY, "eclipse-zenoh version of {}", py.display());
+    assert_eq!(
+        version.trim(),
+        ZENOH_PY,
+        "eclipse-zenoh version of {}",
+        py.display()
+    );
     py
 }
 
@@ -73,8 +78,19 @@ fn watch_py_sees_every_estimate_and_the_fault() {
     let summary_path = dir.join("summary.json");
     let mut watch = Command::new(&py)
         .arg(repo("examples/python/watch.py"))
-        .args(["-m", "peer", "-e", &format!("tcp/127.0.0.1:{}", daemon.port)])
-        .args(["--no-multicast-scouting", "--count", "315", "--timeout", "60"])
+        .args([
+            "-m",
+            "peer",
+            "-e",
+            &format!("tcp/127.0.0.1:{}", daemon.port),
+        ])
+        .args([
+            "--no-multicast-scouting",
+            "--count",
+            "315",
+            "--timeout",
+            "60",
+        ])
         .args(["--every", "10", "--json-summary"])
         .arg(&summary_path)
         .stdout(Stdio::piped())
@@ -89,7 +105,10 @@ fn watch_py_sees_every_estimate_and_the_fault() {
         line.clear();
         let n = stderr.read_line(&mut line).unwrap();
         assert!(n > 0, "watch.py ended before subscribing");
-        assert!(start.elapsed() < Duration::from_secs(30), "watch.py never got ready");
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "watch.py never got ready"
+        );
     }
     let rest = std::thread::spawn(move || {
         let mut s = String::new();
@@ -103,12 +122,30 @@ fn watch_py_sees_every_estimate_and_the_fault() {
     let out = Command::new(sim_publisher_bin())
         .arg("--scenario")
         .arg(repo("config/scenarios/case-a.json"))
-        .args(["--seed", "2", "--speed", "0", "--in-flight", "1", "--wait", "10"])
-        .args(["-m", "peer", "-e", &format!("tcp/127.0.0.1:{}", daemon.port)])
+        .args([
+            "--seed",
+            "2",
+            "--speed",
+            "0",
+            "--in-flight",
+            "1",
+            "--wait",
+            "10",
+        ])
+        .args([
+            "-m",
+            "peer",
+            "-e",
+            &format!("tcp/127.0.0.1:{}", daemon.port),
+        ])
         .arg("--no-multicast-scouting")
         .output()
         .expect("run sim-publisher");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     let start = Instant::now();
     let status = loop {
@@ -149,7 +186,10 @@ fn watch_py_sees_every_estimate_and_the_fault() {
     assert_eq!(first["active"], true);
     assert_eq!(first["stream"], "robot");
     let t0 = first["t"].as_f64().unwrap();
-    assert!((10.0 - 1e-9..=11.2).contains(&t0), "first fault event at {t0}");
+    assert!(
+        (10.0 - 1e-9..=11.2).contains(&t0),
+        "first fault event at {t0}"
+    );
     let theta_at = faults
         .iter()
         .find(|f| f["parameters"].get("theta").is_some())
@@ -159,11 +199,23 @@ fn watch_py_sees_every_estimate_and_the_fault() {
     assert_eq!(robot["faults"].as_u64(), Some(faults.len() as u64));
 
     // The live table: a header and every 10th estimate of the stream.
-    assert!(table.lines().next().unwrap().starts_with("stream"), "{table}");
-    assert_eq!(table.lines().filter(|l| l.starts_with("robot ")).count(), 32, "{table}");
-    assert!(table.contains("FAULT active: stream robot at t = "), "{table}");
+    assert!(
+        table.lines().next().unwrap().starts_with("stream"),
+        "{table}"
+    );
+    assert_eq!(
+        table.lines().filter(|l| l.starts_with("robot ")).count(),
+        32,
+        "{table}"
+    );
+    assert!(
+        table.contains("FAULT active: stream robot at t = "),
+        "{table}"
+    );
 
     daemon.sigterm();
-    assert!(daemon.wait_exit(Duration::from_secs(5)).is_some_and(|s| s.success()));
+    assert!(daemon
+        .wait_exit(Duration::from_secs(5))
+        .is_some_and(|s| s.success()));
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -18,7 +18,10 @@ fn temp_dir(name: &str) -> PathBuf {
 }
 
 fn kfml(args: &[&str]) -> Output {
-    Command::new(kfml_bin()).args(args).output().expect("run kfml")
+    Command::new(kfml_bin())
+        .args(args)
+        .output()
+        .expect("run kfml")
 }
 
 fn text(b: &[u8]) -> String {
@@ -97,7 +100,14 @@ fn check_prints_dimensions_matrices_and_discretisation() {
     let cells = |l: &str| -> Vec<String> { l.split_whitespace().map(str::to_string).collect() };
     assert_eq!(cells(rows[a + 2]), ["i", "-200", "-5"]);
     assert_eq!(cells(rows[a + 3]), ["w", "250", "-5"]);
-    for section in ["B  (2×1)", "G  (2×2)", "Qc = G Gᵀ", "C  (2×2)", "D  (2×1)", "R  (2×2)"] {
+    for section in [
+        "B  (2×1)",
+        "G  (2×2)",
+        "Qc = G Gᵀ",
+        "C  (2×2)",
+        "D  (2×1)",
+        "R  (2×2)",
+    ] {
         assert!(stdout.contains(section), "{section} missing:\n{stdout}");
     }
     assert!(stdout.contains("exact discretisation at dt = 0.01 s"));
@@ -109,7 +119,10 @@ fn check_prints_dimensions_matrices_and_discretisation() {
     let disc = (tr * tr / 4.0 - det).sqrt();
     let (l1, l2) = (tr / 2.0 + disc, tr / 2.0 - disc);
     let phi11 = ((a11 - l2) * (l1 * dt).exp() - (a11 - l1) * (l2 * dt).exp()) / (l1 - l2);
-    let p = rows.iter().position(|l| l.starts_with("Φ = e^{A dt}")).unwrap();
+    let p = rows
+        .iter()
+        .position(|l| l.starts_with("Φ = e^{A dt}"))
+        .unwrap();
     let got: f64 = cells(rows[p + 2])[1].parse().unwrap();
     assert!((got - phi11).abs() < 1e-6, "Φ11 {got} vs {phi11}");
     assert!(stdout.contains("observability rank of (A, C): 2 of 2 (observable)"));
@@ -195,7 +208,12 @@ fn report_draws_the_figures_of_a_fit() {
     );
     assert_svg(
         &figs.join("state-error.svg"),
-        &["<polyline", "error in Omega", "error in deps", "fixed-lag smoothed"],
+        &[
+            "<polyline",
+            "error in Omega",
+            "error in deps",
+            "fixed-lag smoothed",
+        ],
     );
     assert_svg(
         &figs.join("outputs.svg"),
@@ -203,7 +221,12 @@ fn report_draws_the_figures_of_a_fit() {
     );
     assert_svg(
         &figs.join("fault-timeline.svg"),
-        &["<rect", "fault active", "theta named", "theta changed at 10.00 s, named at"],
+        &[
+            "<rect",
+            "fault active",
+            "theta named",
+            "theta changed at 10.00 s, named at",
+        ],
     );
     // One polyline per series at least: θ̂, θ, σ̂, σ and the change markers in parameters.svg.
     let svg = std::fs::read_to_string(figs.join("parameters.svg")).unwrap();
@@ -218,7 +241,9 @@ fn report_draws_the_figures_of_a_fit() {
     ]);
     let stdout = text(&out.stdout);
     assert!(out.status.success());
-    assert!(stdout.contains("skipped: ") && stdout.contains("outputs.svg (needs --model and --data)"));
+    assert!(
+        stdout.contains("skipped: ") && stdout.contains("outputs.svg (needs --model and --data)")
+    );
 
     // A bad second line: exit 2, naming the file and the line.
     let bad = dir.join("bad.jsonl");
@@ -227,8 +252,17 @@ fn report_draws_the_figures_of_a_fit() {
         .next()
         .unwrap()
         .to_string();
-    std::fs::write(&bad, format!("{first}\n{{\"stream\": \"robot\", \"t\": 1}}\n")).unwrap();
-    let out = kfml(&["report", bad.to_str().unwrap(), "--out", figs.to_str().unwrap()]);
+    std::fs::write(
+        &bad,
+        format!("{first}\n{{\"stream\": \"robot\", \"t\": 1}}\n"),
+    )
+    .unwrap();
+    let out = kfml(&[
+        "report",
+        bad.to_str().unwrap(),
+        "--out",
+        figs.to_str().unwrap(),
+    ]);
     let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("bad.jsonl:2: not an estimate object"), "{err}");
