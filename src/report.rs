@@ -254,12 +254,13 @@ fn range(values: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
         return (-1.0, 1.0);
     }
     let span = hi - lo;
-    let span = if span > 1e-12 * hi.abs().max(lo.abs()) && span > 0.0 {
-        span
+    if span > 1e-12 * hi.abs().max(lo.abs()) && span > 0.0 {
+        (lo - pad * span, hi + pad * span)
     } else {
-        lo.abs().max(1.0) * 0.1
-    };
-    (lo - pad * span, hi + pad * span)
+        // A constant series: a band of ±10 % around it (or ±0.1 around 0).
+        let half = lo.abs().max(1.0) * 0.1;
+        (lo - half, hi + half)
+    }
 }
 
 /// A y-axis tick label: scientific for small or large magnitudes (1e-5 is not "0.0").
