@@ -20,7 +20,7 @@
 //! - `workers` — fit workers, 0 = one per core (default 0);
 //! - `catch_up_ms` — when a stream's fits fall behind, a queued measurement that has waited
 //!   less than this is still fitted; older ones are stepped without a fit when newer ones wait
-//!   (the newest window wins) (default 1000);
+//!   (the newest window wins) (default 200: bursts are absorbed, latency under overload stays bounded by it);
 //! - `drain_timeout_ms` — at shutdown, how long queued and in-flight fits may take to finish
 //!   and publish; what is left then is dropped and counted (default 1000, so that `kfml serve`
 //!   exits within 2 s of SIGTERM);
@@ -69,7 +69,7 @@ pub const DEFAULT_MAX_PAYLOAD_BYTES: usize = 64 * 1024;
 /// Default `max_queue`.
 pub const DEFAULT_MAX_QUEUE: usize = 100_000;
 /// Default `catch_up_ms`.
-pub const DEFAULT_CATCH_UP_MS: u64 = 1000;
+pub const DEFAULT_CATCH_UP_MS: u64 = 200;
 /// Default `drain_timeout_ms`.
 pub const DEFAULT_DRAIN_TIMEOUT_MS: u64 = 1000;
 /// Default `idle_timeout_ms` (10 minutes).
