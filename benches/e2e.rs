@@ -3,17 +3,19 @@
 //!
 //!     cargo build --release --workspace --bins       # sim-publisher is another crate
 //!     cargo bench --bench e2e -- latency [--seconds S]
-//!     cargo bench --bench e2e -- capacity [--streams 100,200,400,...] [--seconds S]
+//!     cargo bench --bench e2e -- capacity [--streams 100,200,400,...] [--seconds S] [--stagger]
 //!
 //! `latency`: one stream of case a at 10 Hz published by this process; for every measurement,
 //! the time from its `put` to the receipt of its estimate, and the same minus the estimate's own
 //! `fit.micros` (the daemon's added latency).
 //!
-//! `capacity`: `sim-publisher --streams K --speed 1` (case a, K streams at 10 Hz each) against a
+//! `capacity`: `sim-publisher --streams K --speed 1 [--stagger]` (case a, K streams at 10 Hz
+//! each, in phase or spread over the sample period) against a
 //! fresh daemon, for each K of the list until one fails: lost or skipped estimates (from the
 //! daemon's per-stream status: accepted = estimates, no skipped fit), or a p99 latency above
 //! 20 ms. Latency is sampled on the streams `robot-1…` (`robot-1$*`): from the receipt of the
-//! measurement to the receipt of its estimate, both seen by this process. Prints the daemon's
+//! measurement to the receipt of its estimate, both seen by this process, in the steady state
+//! (t ≥ 3.5 s: after the streams' creation and their first, cold fits). Prints the daemon's
 //! CPU share and peak RSS (VmHWM) and the publisher's CPU share.
 
 use std::collections::HashMap;
@@ -87,9 +89,10 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 fn summary(name: &str, mut v: Vec<f64>) -> String {
     v.sort_by(f64::total_cmp);
     format!(
-        "{name}: n {} p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+        "{name}: n {} p50 {:.3} ms, p90 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
         v.len(),
         quantile(&v, 0.5),
+        quantile(&v, 0.9),
         quantile(&v, 0.99),
         v.last().copied().unwrap_or(f64::NAN)
     )
@@ -218,9 +221,22 @@ async fn latency(seconds: f64) {
         "latency: 1 stream at 10 Hz, {n} measurements put, {} estimates received",
         got.len()
     );
-    println!("  {}", summary("put → estimate", total));
-    println!("  {}", summary("added (minus fit.micros)", added));
+    println!("  {}", summary("put → estimate", total.clone()));
+    println!("  {}", summary("added (minus fit.micros)", added.clone()));
     println!("  {}", summary("fit.micros", fit));
+    let mut worst: Vec<(usize, f64)> = total.iter().copied().enumerate().collect();
+    worst.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let worst: Vec<String> = worst
+        .iter()
+        .take(5)
+        .map(|(k, ms)| format!("k {k}: {ms:.1} ms"))
+        .collect();
+    println!("  slowest: {}", worst.join(", "));
+    // Steady state: without the stream's creation and its first (cold) fit, k < N = 30.
+    let steady = |v: &[f64]| v.iter().skip(30).copied().collect::<Vec<f64>>();
+    println!("  steady state (k ≥ 30):");
+    println!("  {}", summary("put → estimate", steady(&total)));
+    println!("  {}", summary("added (minus fit.micros)", steady(&added)));
     let _ = daemon.kill();
     let _ = daemon.wait();
 }
@@ -249,7 +265,7 @@ impl Round {
     }
 }
 
-async fn capacity_round(k: usize, seconds: f64, scen: &Path) -> Round {
+async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> Round {
     let port = free_local_port().unwrap();
     let mut daemon = spawn_daemon(port, k + 16);
     let own = free_local_port().unwrap();
@@ -299,6 +315,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path) -> Round {
         .arg("--scenario")
         .arg(scen)
         .args(["--streams", &k.to_string(), "--speed", "1", "--no-truth"])
+        .args(stagger.then_some("--stagger"))
         .args(["-e", &format!("tcp/127.0.0.1:{port}")])
         .args([
             "-e",
@@ -347,8 +364,11 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path) -> Round {
     assert_eq!(streams_seen, k, "status replies");
     let meas = meas.lock().unwrap();
     let est = est.lock().unwrap();
+    // Steady state: from t = 3.5 s on, past every stream's creation and first (cold) fit at
+    // t = 2.9 s (N = 30), which all land in the same period.
     let mut lat: Vec<f64> = meas
         .iter()
+        .filter(|((_, t), _)| f64::from_bits(*t) >= 3.5)
         .filter_map(|(key, m)| {
             est.get(key)
                 .map(|e| e.duration_since(*m).as_secs_f64() * 1e3)
@@ -379,10 +399,11 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path) -> Round {
     }
 }
 
-async fn capacity(ks: &[usize], seconds: f64) {
+async fn capacity(ks: &[usize], seconds: f64, stagger: bool) {
     let scen = scenario_file(seconds);
     println!(
-        "capacity: case a, {seconds} s per stream at 10 Hz; held = nothing lost or skipped and p99 ≤ 20 ms"
+        "capacity: case a, {seconds} s per stream at 10 Hz{}; held = nothing lost or skipped and p99 ≤ 20 ms",
+        if stagger { ", streams staggered over the period" } else { ", all streams in phase" }
     );
     println!(
         "{:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9} {:>8}  held",
@@ -400,7 +421,7 @@ async fn capacity(ks: &[usize], seconds: f64) {
     );
     let mut best = None;
     for &k in ks {
-        let r = capacity_round(k, seconds, &scen).await;
+        let r = capacity_round(k, seconds, &scen, stagger).await;
         println!(
             "{:>7} {:>9} {:>9} {:>9} {:>8} {:>8.2} {:>8.2} {:>8.2} {:>8.0}% {:>8.0}% {:>8.1}  {}",
             r.streams,
@@ -446,6 +467,7 @@ fn main() {
                 .collect()
         })
         .unwrap_or_else(|| vec![100, 200, 400, 600, 800, 1000, 1200, 1500, 2000]);
+    let stagger = args.iter().any(|a| a == "--stagger");
     // The benchmark's name: the first argument that is neither a flag nor a flag's value.
     let mut what = None;
     let mut i = 0;
@@ -467,10 +489,10 @@ fn main() {
     rt.block_on(async {
         match what.map(String::as_str) {
             Some("latency") => latency(seconds.unwrap_or(31.4)).await,
-            Some("capacity") => capacity(&ks, seconds.unwrap_or(15.0)).await,
+            Some("capacity") => capacity(&ks, seconds.unwrap_or(15.0), stagger).await,
             None => {
                 latency(seconds.unwrap_or(31.4)).await;
-                capacity(&ks, seconds.unwrap_or(15.0)).await;
+                capacity(&ks, seconds.unwrap_or(15.0), stagger).await;
             }
             Some(other) => panic!("unknown benchmark {other}: latency or capacity"),
         }

@@ -3,7 +3,7 @@
 //!     cargo bench --bench fits [-- ROUNDS]
 //!
 //! Runs the estimator over the shipped reference data (case a, N = 30; case b, N = 10), with
-//! both window priors, ROUNDS times (default 5), and prints the median, p90 and p99 of each
+//! both window priors, ROUNDS times (default 5), and prints the median, p90, p99 and max of each
 //! fit's own wall time (`fit.micros`, cold first windows excluded) and of the whole step
 //! (fit, window pass, smoother, decision). Compare with the peer's 7.8–8.0 ms CPU per fit.
 
@@ -14,10 +14,10 @@ use kfml::data::parse_csv;
 use kfml::estimator::{Estimator, EstimatorConfig};
 use kfml::model::Model;
 
-fn quantiles(mut v: Vec<f64>) -> (f64, f64, f64) {
+fn quantiles(mut v: Vec<f64>) -> (f64, f64, f64, f64) {
     v.sort_by(f64::total_cmp);
     let q = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-    (q(0.5), q(0.9), q(0.99))
+    (q(0.5), q(0.9), q(0.99), q(1.0))
 }
 
 fn main() {
@@ -36,7 +36,7 @@ fn main() {
         ("a", 30, include_str!("../tests/data/case_a_seed1.data.csv")),
         ("b", 10, include_str!("../tests/data/case_b_seed1.data.csv")),
     ];
-    println!("warm window fits, {rounds} rounds; µs: median / p90 / p99");
+    println!("warm window fits, {rounds} rounds; µs: median / p90 / p99 / max");
     for (case, n, csv) in cases {
         let data = parse_csv(csv, &model, case).unwrap();
         for prior in ["running", "refilter"] {
@@ -61,10 +61,10 @@ fn main() {
                     }
                 }
             }
-            let (f50, f90, f99) = quantiles(fits.clone());
-            let (s50, s90, s99) = quantiles(steps);
+            let (f50, f90, f99, fmax) = quantiles(fits.clone());
+            let (s50, s90, s99, smax) = quantiles(steps);
             println!(
-                "case {case} N = {n:>2} {prior:>8}: fit {f50:>6.1} / {f90:>6.1} / {f99:>6.1}   step {s50:>6.1} / {s90:>6.1} / {s99:>6.1}   ({} fits)",
+                "case {case} N = {n:>2} {prior:>8}: fit {f50:>6.1} / {f90:>6.1} / {f99:>6.1} / {fmax:>7.1}   step {s50:>6.1} / {s90:>6.1} / {s99:>6.1} / {smax:>7.1}   ({} fits)",
                 fits.len()
             );
         }

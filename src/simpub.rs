@@ -83,6 +83,9 @@ pub struct PublishOptions {
     pub estimate_timeout: Duration,
     /// Whether to publish the truth.
     pub truth: bool,
+    /// Spread the streams evenly over one sample period (stream i of K at i/K of it) instead
+    /// of publishing them all at once: a fleet's robots are not in phase. Paced runs only.
+    pub stagger: bool,
 }
 
 impl Default for PublishOptions {
@@ -94,6 +97,7 @@ impl Default for PublishOptions {
             match_timeout: Duration::from_secs(10),
             estimate_timeout: Duration::from_secs(10),
             truth: true,
+            stagger: false,
         }
     }
 }
@@ -259,6 +263,12 @@ pub async fn publish(
         .filter_map(|s| s.data.t.first().copied())
         .fold(f64::INFINITY, f64::min);
     let mut report = PublishReport::default();
+    // With `stagger`: stream i's samples go out i/K of a sample period after the tick.
+    let period = streams
+        .first()
+        .filter(|s| s.data.t.len() > 1)
+        .map(|s| (s.data.t[1] - s.data.t[0]) / opts.speed)
+        .filter(|p| p.is_finite() && *p > 0.0 && opts.in_flight.is_none() && opts.stagger);
     for j in 0..total {
         // Pacing: the earliest t_j over the streams.
         if opts.speed > 0.0 {
@@ -300,7 +310,12 @@ pub async fn publish(
                 break;
             }
         }
-        for (s, p) in streams.iter().zip(&pubs) {
+        let tick = tokio::time::Instant::now();
+        for (i, (s, p)) in streams.iter().zip(&pubs).enumerate() {
+            if let Some(period) = period {
+                let offset = period * i as f64 / streams.len() as f64;
+                tokio::time::sleep_until(tick + Duration::from_secs_f64(offset)).await;
+            }
             let d = &s.data;
             let t = d.t[j];
             if let Some(ip) = &p.input {

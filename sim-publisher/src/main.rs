@@ -56,6 +56,10 @@ struct Cli {
     /// Do not publish the truth.
     #[arg(long)]
     no_truth: bool,
+    /// Spread the streams' samples evenly over one sample period instead of publishing them
+    /// all at the same instant (a fleet's robots are not in phase).
+    #[arg(long)]
+    stagger: bool,
     /// Log lines on stderr: `text` or `json` (one object per line).
     #[arg(long, value_enum, default_value = "text")]
     log_format: kfml::cli::LogFormat,
@@ -114,6 +118,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
         in_flight: cli.in_flight,
         match_timeout: Duration::from_secs_f64(cli.wait),
         truth: !cli.no_truth,
+        stagger: cli.stagger,
         ..PublishOptions::default()
     };
     let session = zenoh::open(zconfig)
