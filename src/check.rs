@@ -130,16 +130,7 @@ pub fn report(model: &Model, origin: &str, point: Point, dt: f64) -> Result<Stri
     };
     let sys = model.matrices(&p);
     let qc = sys.qc();
-    let named: [(&str, &DMatrix<f64>); 7] = [
-        ("A", &sys.a),
-        ("B", &sys.b),
-        ("G", &sys.g),
-        ("C", &sys.c),
-        ("D", &sys.d),
-        ("R", &sys.r),
-        ("Qc", &qc),
-    ];
-    for (name, m) in named {
+    for (name, m) in sys.named().into_iter().chain([("Qc", &qc)]) {
         if let Some((i, j)) = non_finite(m) {
             bail!(
                 "{origin}: matrix {name}, entry ({i},{j}) is {} at the {point_name} parameters",

@@ -189,6 +189,18 @@ impl SystemMatrices {
     pub fn qc(&self) -> DMatrix<f64> {
         &self.g * self.g.transpose()
     }
+
+    /// The matrices with the names the model file gives them: A, B, G, C, D, R.
+    pub fn named(&self) -> [(&'static str, &DMatrix<f64>); 6] {
+        [
+            ("A", &self.a),
+            ("B", &self.b),
+            ("G", &self.g),
+            ("C", &self.c),
+            ("D", &self.d),
+            ("R", &self.r),
+        ]
+    }
 }
 
 /// One matrix entry: a constant or a compiled expression over the symbol table.

@@ -742,16 +742,10 @@ impl Scenario {
     /// The model's matrices at a regime, checked finite.
     fn system(&self, model: &Model, regime: &Regime) -> Result<SystemMatrices, SimError> {
         let sys = model.matrices(&regime.p);
-        let bad = [
-            ("A", &sys.a),
-            ("B", &sys.b),
-            ("G", &sys.g),
-            ("C", &sys.c),
-            ("D", &sys.d),
-            ("R", &sys.r),
-        ]
-        .into_iter()
-        .find(|(_, m)| m.iter().any(|v| !v.is_finite()));
+        let bad = sys
+            .named()
+            .into_iter()
+            .find(|(_, m)| m.iter().any(|v| !v.is_finite()));
         match bad {
             None => Ok(sys),
             Some((matrix, _)) => {

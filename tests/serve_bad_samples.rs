@@ -7,47 +7,25 @@ mod common;
 use std::time::{Duration, Instant};
 
 use common::*;
-use kfml::config::ServeConfig;
 use kfml::io::load_scenario;
-use kfml::service::Daemon;
 use kfml::sim::simulate;
 use kfml::wire::{InputSample, MeasurementSample};
-use kfml::zenoh_args::ZenohArgs;
-use zenoh::bytes::Encoding;
-use zenoh::qos::CongestionControl;
 
 async fn put(p: &zenoh::pubsub::Publisher<'static>, text: String) {
     p.put(text).await.unwrap()
 }
 
-async fn publisher(session: &zenoh::Session, key: &str) -> zenoh::pubsub::Publisher<'static> {
-    session
-        .declare_publisher(key.to_string())
-        .encoding(Encoding::APPLICATION_JSON)
-        .congestion_control(CongestionControl::Block)
-        .await
-        .unwrap()
-}
+use common::json_publisher as publisher;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_samples_are_counted_and_change_nothing() {
     let started = Instant::now();
     let (scenario, model) = load_scenario(&repo("config/scenarios/case-a.json")).unwrap();
     let data = simulate(&model, &scenario, 3).unwrap();
-    let port = free_port();
-    let mut config = ServeConfig::new(
-        model.clone(),
-        ZenohArgs::loopback(Some(port), None).to_config().unwrap(),
-    );
-    config.estimator = shipped_estimator_config();
-    let cfg = config.estimator.clone();
-    let daemon = Daemon::start(config).await.unwrap();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let handle = tokio::spawn(daemon.run(async {
-        let _ = stopped.await;
-    }));
+    let cfg = shipped_estimator_config();
+    let daemon = InProcessDaemon::start(model.clone(), |_| {}).await;
 
-    let session = connect(port).await;
+    let session = connect(daemon.port).await;
     let (_sub, got) = collect(&session, "kfml/robot/estimate").await;
     let input = publisher(&session, "kfml/robot/input").await;
     let meas = publisher(&session, "kfml/robot/measurement").await;
@@ -143,8 +121,7 @@ async fn bad_samples_are_counted_and_change_nothing() {
     assert_eq!(all.len(), 1);
 
     session.close().await.unwrap();
-    let _ = stop.send(());
-    let report = handle.await.unwrap().unwrap();
+    let report = daemon.stop().await;
     assert_eq!(report.accepted, data.len() as u64);
     assert_eq!(report.estimates, data.len() as u64);
     eprintln!(
@@ -159,19 +136,13 @@ async fn bad_samples_are_counted_and_change_nothing() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn held_inputs_and_refused_streams() {
     let (_, model) = load_scenario(&repo("config/scenarios/case-a.json")).unwrap();
-    let port = free_port();
-    let mut config = ServeConfig::new(
-        model.clone(),
-        ZenohArgs::loopback(Some(port), None).to_config().unwrap(),
-    );
-    config.input_wait = Duration::from_millis(20);
-    config.max_streams = 1;
-    let daemon = Daemon::start(config).await.unwrap();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let handle = tokio::spawn(daemon.run(async {
-        let _ = stopped.await;
-    }));
-    let session = connect(port).await;
+    let daemon = InProcessDaemon::start(model.clone(), |c| {
+        c.estimator = kfml::estimator::EstimatorConfig::default();
+        c.input_wait = Duration::from_millis(20);
+        c.max_streams = 1;
+    })
+    .await;
+    let session = connect(daemon.port).await;
     let (_sub, got) = collect(&session, "kfml/r1/estimate").await;
     let input = publisher(&session, "kfml/r1/input").await;
     let meas = publisher(&session, "kfml/r1/measurement").await;
@@ -204,6 +175,5 @@ async fn held_inputs_and_refused_streams() {
     assert!(get(&session, "kfml/r2/status").await[0].is_err());
 
     session.close().await.unwrap();
-    let _ = stop.send(());
-    handle.await.unwrap().unwrap();
+    daemon.stop().await;
 }

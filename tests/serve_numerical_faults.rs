@@ -8,14 +8,9 @@ mod common;
 use std::time::Duration;
 
 use common::*;
-use kfml::config::ServeConfig;
 use kfml::io::load_scenario;
-use kfml::service::Daemon;
 use kfml::sim::simulate;
 use kfml::wire::{InputSample, MeasurementSample};
-use kfml::zenoh_args::ZenohArgs;
-use zenoh::bytes::Encoding;
-use zenoh::qos::CongestionControl;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn overflowing_likelihood_and_a_long_gap_are_counted_and_survived() {
@@ -26,29 +21,13 @@ async fn overflowing_likelihood_and_a_long_gap_are_counted_and_survived() {
     for t in &mut data.t[150..] {
         *t += 600.0;
     }
-    let port = free_port();
-    let mut config = ServeConfig::new(
-        model.clone(),
-        ZenohArgs::loopback(Some(port), None).to_config().unwrap(),
-    );
-    config.estimator = shipped_estimator_config();
-    let cfg = config.estimator.clone();
-    let daemon = Daemon::start(config).await.unwrap();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let handle = tokio::spawn(daemon.run(async {
-        let _ = stopped.await;
-    }));
+    let cfg = shipped_estimator_config();
+    let daemon = InProcessDaemon::start(model.clone(), |_| {}).await;
 
-    let session = connect(port).await;
+    let session = connect(daemon.port).await;
     let (_sub, got) = collect(&session, "kfml/robot/estimate").await;
-    let publisher = |key: &'static str| {
-        session
-            .declare_publisher(key)
-            .encoding(Encoding::APPLICATION_JSON)
-            .congestion_control(CongestionControl::Block)
-    };
-    let input = publisher("kfml/robot/input").await.unwrap();
-    let meas = publisher("kfml/robot/measurement").await.unwrap();
+    let input = json_publisher(&session, "kfml/robot/input").await;
+    let meas = json_publisher(&session, "kfml/robot/measurement").await;
     wait_ready(&session, Duration::from_secs(10)).await;
     for k in 0..data.len() {
         let (t, u, y) = (
@@ -93,7 +72,6 @@ async fn overflowing_likelihood_and_a_long_gap_are_counted_and_survived() {
     );
 
     session.close().await.unwrap();
-    let _ = stop.send(());
-    let report = handle.await.unwrap().unwrap();
+    let report = daemon.stop().await;
     assert_eq!(report.estimates, data.len() as u64);
 }

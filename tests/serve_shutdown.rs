@@ -43,14 +43,8 @@ async fn sigterm_mid_stream_publishes_what_was_accepted() {
     let mut daemon = DaemonProc::spawn(&[]);
     let session = connect(daemon.port).await;
     let (_sub, got) = collect(&session, "kfml/robot/estimate").await;
-    let publisher = |key: &'static str| {
-        session
-            .declare_publisher(key)
-            .encoding(Encoding::APPLICATION_JSON)
-            .congestion_control(CongestionControl::Block)
-    };
-    let input = publisher("kfml/robot/input").await.unwrap();
-    let meas = publisher("kfml/robot/measurement").await.unwrap();
+    let input = json_publisher(&session, "kfml/robot/input").await;
+    let meas = json_publisher(&session, "kfml/robot/measurement").await;
     wait_ready(&session, Duration::from_secs(10)).await;
 
     let (m, r) = (model.m(), model.r());

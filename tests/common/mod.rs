@@ -380,3 +380,52 @@ pub async fn open_mode(mode: &str, connect: Option<u16>, listen: Option<u16>) ->
         .await
         .expect("open a Zenoh session")
 }
+
+/// A JSON publisher with `CongestionControl::Block` (what a robot's client would declare).
+pub async fn json_publisher(
+    session: &zenoh::Session,
+    key: &str,
+) -> zenoh::pubsub::Publisher<'static> {
+    session
+        .declare_publisher(key.to_string())
+        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .unwrap()
+}
+
+/// The daemon run in this process (`kfml::service::Daemon`) on its own loopback port.
+pub struct InProcessDaemon {
+    /// Its listen port.
+    pub port: u16,
+    stop: tokio::sync::oneshot::Sender<()>,
+    handle: tokio::task::JoinHandle<anyhow::Result<kfml::service::Report>>,
+}
+
+impl InProcessDaemon {
+    /// Starts it with `model`, the shipped estimator settings, and `tweak` applied last.
+    pub async fn start(
+        model: Arc<Model>,
+        tweak: impl FnOnce(&mut kfml::config::ServeConfig),
+    ) -> InProcessDaemon {
+        let port = free_port();
+        let mut config = kfml::config::ServeConfig::new(
+            model,
+            ZenohArgs::loopback(Some(port), None).to_config().unwrap(),
+        );
+        config.estimator = shipped_estimator_config();
+        tweak(&mut config);
+        let daemon = kfml::service::Daemon::start(config).await.unwrap();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let handle = tokio::spawn(daemon.run(async {
+            let _ = stopped.await;
+        }));
+        InProcessDaemon { port, stop, handle }
+    }
+
+    /// Shuts it down cleanly and returns its report.
+    pub async fn stop(self) -> kfml::service::Report {
+        let _ = self.stop.send(());
+        self.handle.await.unwrap().unwrap()
+    }
+}
