@@ -1,17 +1,17 @@
 //! The Zenoh daemon behind `kfml serve` (SPEC §4): one KF-ML estimator per stream.
 //!
 //! Data flow:
-//! 1. two subscribers, `<prefix>/*/input` and `<prefix>/*/measurement`, push every sample
-//!    into one bounded channel from Zenoh's receive callback (a full channel blocks the
-//!    callback, which pushes back on the link: nothing is dropped, and with
-//!    `CongestionControl::Block` on the sender nothing is lost end to end);
-//! 2. the receiver task takes them in arrival order, checks the payload size, parses,
-//!    validates with the estimator's rules and pairs measurements with inputs
-//!    ([`pairing`]); a rejected sample is counted by reason, logged (rate-limited) and changes
-//!    nothing; an accepted one goes into its stream's queue. No fit ever runs here;
-//! 3. a stream with queued work gets a driver task, which waits for one of `workers` permits
-//!    (a fair semaphore, so streams take turns) and runs the whole queue on a blocking thread
-//!    ([`stream`]): older samples stepped without a fit, the newest with one, every estimate
+//! 1. two subscribers, `<prefix>/*/input` and `<prefix>/*/measurement`, hand every sample to
+//!    the receiver right in Zenoh's receive callback (one lock, no channel or task hop; the
+//!    samples of one link arrive in order);
+//! 2. the receiver checks the payload size, parses, validates with the estimator's rules and
+//!    pairs measurements with inputs ([`pairing`]); a rejected sample is counted by reason,
+//!    logged (rate-limited) and changes nothing; an accepted one goes into its stream's queue.
+//!    No fit ever runs here (a few µs per sample); a timer task releases the measurements
+//!    whose input wait is over and evicts idle streams;
+//! 3. a stream with queued work is queued for the `workers` fit threads ([`pool`]; streams take
+//!    turns), and one of them runs its whole queue ([`stream`]): older samples fitted while
+//!    they have waited less than `catch_up`, else stepped without a fit, every estimate
 //!    published in `seq` order through a [`sink::Sink`] (Zenoh: `<prefix>/<stream>/estimate`,
 //!    `…/fault` on every change of the decision);
 //! 4. a queryable on `<prefix>/*/status` answers with [`stream::StreamStatus`] as JSON, one on
@@ -25,14 +25,15 @@
 //! stream's pairing and estimator start over (queued work of the old sequence is finished
 //! first), `seq` continues.
 //!
-//! Shutdown ([`Daemon::run`]'s future resolves): the subscribers are undeclared, samples already
-//! received are still handled, measurements still waiting for an input are released with the
+//! Shutdown ([`Daemon::run`]'s future resolves): the subscribers are undeclared, samples
+//! arriving after that are ignored, measurements still waiting for an input are released with the
 //! last input held, in-flight and queued fits finish and are published (up to
 //! `drain_timeout`); past it the queued measurements are dropped and counted (a fit in flight
 //! still completes, so only whole estimates are published), then the session is closed.
 
 pub mod intake;
 pub mod pairing;
+mod pool;
 pub mod sink;
 pub mod stream;
 
@@ -46,8 +47,7 @@ use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use tokio::sync::Semaphore;
-use tokio::task::JoinSet;
+use tokio::sync::Notify;
 use tracing::{debug, error, info, warn};
 use zenoh::bytes::Encoding;
 use zenoh::key_expr::KeyExpr;
@@ -59,18 +59,13 @@ use crate::wire::{InputSample, MeasurementSample};
 
 use intake::{parse_input, parse_measurement, Reason, Rejection};
 use pairing::{Pairing, Ready};
+use pool::FitPool;
 use sink::{Sink, ZenohSink};
 use stream::{lock, DaemonCounts, DaemonStatus, Job, StreamShared, Totals};
-
-/// Samples the receive callback may queue ahead of the receiver before it blocks.
-pub const INTAKE_CAPACITY: usize = 8192;
 
 /// Distinct refused stream ids remembered, as 64-bit hashes (≈ 2.4 MB at most); beyond,
 /// `refused_streams` stops growing while `refused_samples` still counts.
 pub const MAX_REFUSED_IDS: usize = 200_000;
-
-/// Samples the receiver handles before it yields to the other tasks (status, drivers).
-const YIELD_EVERY: u32 = 64;
 
 /// How long, past the drain timeout, shutdown waits for the fits still in flight.
 const ABORT_GRACE: Duration = Duration::from_millis(300);
@@ -176,9 +171,10 @@ pub struct Daemon {
     config: Arc<ServeConfig>,
     session: zenoh::Session,
     owns_session: bool,
-    sink: Arc<dyn Sink>,
     registry: Arc<Registry>,
-    intake: flume::Receiver<(Kind, Sample)>,
+    receiver: Arc<Mutex<Receiver>>,
+    /// Woken when the receiver arms an earlier input-wait deadline.
+    timer: Arc<Notify>,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     queryable: Queryable,
     daemon_queryable: Queryable,
@@ -208,18 +204,43 @@ impl Daemon {
         sink: Arc<dyn Sink>,
     ) -> Result<Daemon> {
         let prefix = config.prefix.clone();
-        let (tx, rx) = flume::bounded(INTAKE_CAPACITY);
+        let config = Arc::new(config);
+        let registry = Arc::new(Registry {
+            prefix: prefix.clone(),
+            max_streams: config.max_streams,
+            streams: RwLock::new(HashMap::new()),
+            refused_streams: AtomicU64::new(0),
+            refused_samples: AtomicU64::new(0),
+            bad_key: AtomicU64::new(0),
+            evicted_streams: AtomicU64::new(0),
+            retired: Mutex::new(Totals::default()),
+            started: Instant::now(),
+            zid: session.zid().to_string(),
+        });
+        let abort = Arc::new(AtomicBool::new(false));
+        let timer = Arc::new(Notify::new());
+        let receiver = Arc::new(Mutex::new(Receiver {
+            pool: Arc::new(FitPool::start(config.workers, sink, abort.clone())?),
+            config: config.clone(),
+            registry: registry.clone(),
+            streams: HashMap::new(),
+            refused_ids: HashSet::new(),
+            id_hasher: RandomState::new(),
+            deadlines: BinaryHeap::new(),
+            timer: timer.clone(),
+            bad_key_log: RateLimit::default(),
+            refused_log: RateLimit::default(),
+            ready: Vec::new(),
+            abort,
+            closed: false,
+        }));
         let mut subscribers = Vec::new();
         for (kind, suffix) in [(Kind::Input, "input"), (Kind::Measurement, "measurement")] {
             let key = format!("{prefix}/*/{suffix}");
-            let tx = tx.clone();
-            // One channel for both keys keeps their arrival order; `send` blocks when full
-            // (back-pressure on the link) and fails only once the daemon stopped receiving.
+            let rx = receiver.clone();
             let sub = session
                 .declare_subscriber(key.clone())
-                .callback(move |sample| {
-                    let _ = tx.send((kind, sample));
-                })
+                .callback(move |sample| lock(&rx).handle(kind, &sample, Instant::now()))
                 .await
                 .map_err(anyhow::Error::from_boxed)
                 .with_context(|| format!("cannot subscribe to {key}"))?;
@@ -245,25 +266,13 @@ impl Daemon {
             workers = config.workers,
             "serving {prefix}/*/input, {prefix}/*/measurement, {status_key}, {daemon_key}"
         );
-        let registry = Arc::new(Registry {
-            prefix,
-            max_streams: config.max_streams,
-            streams: RwLock::new(HashMap::new()),
-            refused_streams: AtomicU64::new(0),
-            refused_samples: AtomicU64::new(0),
-            bad_key: AtomicU64::new(0),
-            evicted_streams: AtomicU64::new(0),
-            retired: Mutex::new(Totals::default()),
-            started: Instant::now(),
-            zid: session.zid().to_string(),
-        });
         Ok(Daemon {
-            config: Arc::new(config),
+            config,
             session,
             owns_session: false,
-            sink,
             registry,
-            intake: rx,
+            receiver,
+            timer,
             subscribers,
             queryable,
             daemon_queryable,
@@ -281,9 +290,9 @@ impl Daemon {
             config,
             session,
             owns_session,
-            sink,
             registry,
-            intake,
+            receiver,
+            timer,
             subscribers,
             queryable,
             daemon_queryable,
@@ -300,93 +309,34 @@ impl Daemon {
             registry.clone(),
             info,
         ));
-        let mut rx = Receiver {
-            workers: Arc::new(Semaphore::new(config.workers.max(1))),
-            config: config.clone(),
-            registry: registry.clone(),
-            sink,
-            streams: HashMap::new(),
-            refused_ids: HashSet::new(),
-            id_hasher: RandomState::new(),
-            deadlines: BinaryHeap::new(),
-            drivers: JoinSet::new(),
-            bad_key_log: RateLimit::default(),
-            refused_log: RateLimit::default(),
-            ready: Vec::new(),
-            abort: Arc::new(AtomicBool::new(false)),
-        };
-        // The idle scan runs a few times per idle period (at most every second).
-        let scan = config.idle_timeout.map_or(Duration::from_secs(3600), |d| {
-            (d / 4).clamp(Duration::from_millis(10), Duration::from_secs(1))
-        });
-        let mut evict_tick = tokio::time::interval(scan);
-        evict_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let mut handled: u32 = 0;
-        tokio::pin!(shutdown);
-        loop {
-            let deadline = rx.deadlines.peek().map(|Reverse((d, _))| *d);
-            tokio::select! {
-                _ = &mut shutdown => break,
-                ev = intake.recv_async() => match ev {
-                    Ok((kind, sample)) => {
-                        rx.handle(kind, &sample, Instant::now());
-                        handled = handled.wrapping_add(1);
-                        if handled % YIELD_EVERY == 0 {
-                            // Under a flood the channel is never empty: let the status
-                            // queryables and the drivers have this thread now and then.
-                            tokio::task::yield_now().await;
-                        }
-                    }
-                    Err(_) => {
-                        error!("the Zenoh subscribers stopped");
-                        break;
-                    }
-                },
-                _ = sleep_until(deadline), if deadline.is_some() => rx.expire(Instant::now()),
-                _ = evict_tick.tick(), if config.idle_timeout.is_some() => rx.evict(Instant::now()),
-                Some(res) = rx.drivers.join_next(), if !rx.drivers.is_empty() => {
-                    if let Err(e) = res {
-                        error!("a stream driver failed: {e}");
-                    }
-                }
-            }
-        }
+        let timer_task = tokio::spawn(keep_time(receiver.clone(), timer, config.idle_timeout));
+        shutdown.await;
 
         info!("shutting down: no more samples; finishing the fits in flight");
-        // Undeclare while still draining the channel: a receive callback blocked on a full
-        // channel must be able to finish. Samples received until then are still handled.
-        let undeclare = tokio::spawn(async move {
-            for sub in subscribers {
-                if let Err(e) = sub.undeclare().await {
-                    warn!("undeclaring a subscriber: {e}");
-                }
-            }
-        });
-        tokio::pin!(undeclare);
-        loop {
-            tokio::select! {
-                _ = &mut undeclare => break,
-                ev = intake.recv_async() => match ev {
-                    Ok((kind, sample)) => rx.handle(kind, &sample, Instant::now()),
-                    Err(_) => break,
-                },
+        for sub in subscribers {
+            if let Err(e) = sub.undeclare().await {
+                warn!("undeclaring a subscriber: {e}");
             }
         }
-        let now = Instant::now();
-        while let Ok((kind, sample)) = intake.try_recv() {
-            rx.handle(kind, &sample, now);
-        }
-        rx.flush();
-        if !rx.drain(config.drain_timeout).await {
+        timer_task.abort();
+        let (pool, abort) = {
+            let mut rx = lock(&receiver);
+            // A callback still running past the undeclaration finds the receiver closed.
+            rx.closed = true;
+            rx.flush();
+            (rx.pool.clone(), rx.abort.clone())
+        };
+        if !pool.wait_idle(config.drain_timeout).await {
             // Queued measurements are dropped from here on; the fits in flight complete.
-            rx.abort.store(true, Ordering::Relaxed);
-            if !rx.drain(ABORT_GRACE).await {
+            abort.store(true, Ordering::Relaxed);
+            if !pool.wait_idle(ABORT_GRACE).await {
                 error!("fits still running {ABORT_GRACE:?} past the drain timeout; leaving them");
             }
         }
         status_task.abort();
         daemon_status_task.abort();
-        let report = rx.report();
+        let report = lock(&receiver).report();
+        pool.close();
         if report.dropped > 0 {
             warn!(
                 dropped = report.dropped,
@@ -412,6 +362,24 @@ impl Daemon {
                 .context("closing the Zenoh session")?;
         }
         Ok(report)
+    }
+}
+
+/// Releases the measurements whose input wait is over, and evicts idle streams, until aborted.
+async fn keep_time(receiver: Arc<Mutex<Receiver>>, wake: Arc<Notify>, idle: Option<Duration>) {
+    // The idle scan runs a few times per idle period (at most every second).
+    let scan = idle.map_or(Duration::from_secs(3600), |d| {
+        (d / 4).clamp(Duration::from_millis(10), Duration::from_secs(1))
+    });
+    let mut evict_tick = tokio::time::interval(scan);
+    evict_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        let deadline = lock(&receiver).deadlines.peek().map(|Reverse((d, _))| *d);
+        tokio::select! {
+            _ = wake.notified() => {}
+            _ = sleep_until(deadline), if deadline.is_some() => lock(&receiver).expire(Instant::now()),
+            _ = evict_tick.tick(), if idle.is_some() => lock(&receiver).evict(Instant::now()),
+        }
     }
 }
 
@@ -458,19 +426,22 @@ struct RecvStream {
 struct Receiver {
     config: Arc<ServeConfig>,
     registry: Arc<Registry>,
-    sink: Arc<dyn Sink>,
-    workers: Arc<Semaphore>,
+    /// The fit workers.
+    pool: Arc<FitPool>,
     streams: HashMap<String, RecvStream>,
     /// Hashes of the refused stream ids (at most [`MAX_REFUSED_IDS`]).
     refused_ids: HashSet<u64>,
     id_hasher: RandomState,
     deadlines: BinaryHeap<Reverse<(Instant, String)>>,
-    drivers: JoinSet<()>,
+    /// Wakes [`keep_time`] when a deadline is armed.
+    timer: Arc<Notify>,
     bad_key_log: RateLimit,
     refused_log: RateLimit,
     ready: Vec<Ready>,
     /// Set at shutdown once the drain timeout passed: queued work is dropped.
     abort: Arc<AtomicBool>,
+    /// Set at shutdown: samples are ignored.
+    closed: bool,
 }
 
 /// A parsed sample.
@@ -508,6 +479,9 @@ impl Receiver {
     }
 
     fn handle(&mut self, kind: Kind, sample: &Sample, now: Instant) {
+        if self.closed {
+            return;
+        }
         let key = sample.key_expr().as_str();
         let id = match self.stream_id(key) {
             Ok(id) => id,
@@ -693,7 +667,8 @@ impl Receiver {
         true
     }
 
-    /// Moves the stream's releasable measurements to its work queue and starts a driver.
+    /// Moves the stream's releasable measurements to its work queue and queues the stream
+    /// for the fit workers unless it is already queued or running.
     fn release(&mut self, id: &str, now: Instant, flush: bool) {
         let Some(s) = self.streams.get_mut(id) else {
             return;
@@ -703,6 +678,13 @@ impl Receiver {
         if let Some(d) = s.pairing.deadline() {
             if s.armed != Some(d) {
                 s.armed = Some(d);
+                if self
+                    .deadlines
+                    .peek()
+                    .is_none_or(|Reverse((next, _))| d < *next)
+                {
+                    self.timer.notify_one();
+                }
                 self.deadlines.push(Reverse((d, id.to_string())));
             }
         } else {
@@ -719,11 +701,7 @@ impl Receiver {
             !std::mem::replace(&mut w.busy, true)
         };
         if start {
-            let shared = s.shared.clone();
-            let sink = self.sink.clone();
-            let workers = self.workers.clone();
-            let abort = self.abort.clone();
-            self.drivers.spawn(drive(shared, sink, workers, abort));
+            self.pool.submit(s.shared.clone());
         }
     }
 
@@ -794,19 +772,6 @@ impl Receiver {
         );
     }
 
-    /// Waits for every driver to finish, at most `limit`; whether they all did.
-    async fn drain(&mut self, limit: Duration) -> bool {
-        tokio::time::timeout(limit, async {
-            while let Some(res) = self.drivers.join_next().await {
-                if let Err(e) = res {
-                    error!("a stream driver failed: {e}");
-                }
-            }
-        })
-        .await
-        .is_ok()
-    }
-
     fn report(&self) -> Report {
         let (streams, t) = self.registry.totals();
         Report {
@@ -819,38 +784,6 @@ impl Receiver {
             fits: t.fits,
             skipped_fits: t.skipped_fits,
             dropped: t.dropped,
-        }
-    }
-}
-
-/// Runs a stream's queue on the worker pool until it is empty. One driver per busy stream.
-async fn drive(
-    stream: Arc<StreamShared>,
-    sink: Arc<dyn Sink>,
-    workers: Arc<Semaphore>,
-    abort: Arc<AtomicBool>,
-) {
-    loop {
-        // Waiting here (not in the blocking pool) bounds the fits to `workers` at a time, and
-        // the semaphore's FIFO order lets streams take turns.
-        let Ok(permit) = workers.clone().acquire_owned().await else {
-            return;
-        };
-        let s = stream.clone();
-        let k = sink.clone();
-        let a = abort.clone();
-        let done = tokio::task::spawn_blocking(move || {
-            let _permit = permit;
-            s.run_batch(&*k, &a)
-        })
-        .await;
-        if let Err(e) = done {
-            error!(stream = %stream.name, "fit worker panicked: {e}");
-        }
-        let mut w = lock(&stream.work);
-        if w.jobs.is_empty() {
-            w.busy = false;
-            return;
         }
     }
 }

@@ -1,6 +1,6 @@
 //! Where a stream's estimates and fault events go: Zenoh in production, memory in tests.
 //!
-//! The fit workers push into a [`StreamSink`] from a blocking thread, one stream at a time, in
+//! The fit worker threads push into a [`StreamSink`], one stream at a time, in
 //! `seq` order; a sink may block (Zenoh's `CongestionControl::Block` does when the link is
 //! full) but must not drop anything silently: an error is returned, counted and logged.
 

@@ -190,7 +190,7 @@ pub(crate) enum Job {
 #[derive(Default)]
 pub(crate) struct WorkQueue {
     pub jobs: VecDeque<Job>,
-    /// Whether a driver task owns the stream (queued for or running on a worker).
+    /// Whether the stream is queued for or running on a fit worker.
     pub busy: bool,
 }
 
