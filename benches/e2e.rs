@@ -3,11 +3,16 @@
 //!
 //!     cargo build --release --workspace --bins       # sim-publisher is another crate
 //!     cargo bench --bench e2e -- latency [--seconds S]
+//!     cargo bench --bench e2e -- floor [--seconds S]
 //!     cargo bench --bench e2e -- capacity [--streams 100,200,400,...] [--seconds S] [--stagger]
 //!
 //! `latency`: one stream of case a at 10 Hz published by this process; for every measurement,
 //! the time from its `put` to the receipt of its estimate, and the same minus the estimate's own
 //! `fit.micros` (the daemon's added latency).
+//!
+//! `floor`: the same schedule against an echo peer in a child process (this binary, `echo
+//! PORT`) that answers each measurement with an estimate-shaped message at once: what the two
+//! Zenoh hops alone cost on this machine, the floor under `latency`'s added latency.
 //!
 //! `capacity`: `sim-publisher --streams K --speed 1 [--stagger]` (case a, K streams at 10 Hz
 //! each, in phase or spread over the sample period) against a
@@ -148,9 +153,50 @@ async fn wait_connected(session: &zenoh::Session) {
     }
 }
 
-async fn latency(seconds: f64) {
+/// The `floor` peer: answers every `kfml/lat/measurement` on `kfml/lat/estimate` at once.
+async fn echo(port: u16) {
+    let cfg = ZenohArgs::loopback(Some(port), None).to_config().unwrap();
+    let session = zenoh::open(cfg).await.expect("open zenoh session");
+    let publisher = session
+        .declare_publisher("kfml/lat/estimate")
+        .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
+        .await
+        .unwrap();
+    let seq = std::sync::atomic::AtomicU64::new(0);
+    let _sub = session
+        .declare_subscriber("kfml/lat/measurement")
+        .callback(move |s| {
+            use zenoh::Wait;
+            let Ok(m) = serde_json::from_slice::<MeasurementSample>(&s.payload().to_bytes()) else {
+                return;
+            };
+            let k = seq.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let json = serde_json::json!({"stream": "lat", "t": m.t, "seq": k, "fit": null});
+            publisher.put(json.to_string()).wait().unwrap();
+        })
+        .await
+        .unwrap();
+    std::future::pending::<()>().await;
+}
+
+/// Starts the `floor` echo peer (this binary) listening on `port`.
+fn spawn_echo(port: u16) -> Child {
+    Command::new(std::env::current_exe().unwrap())
+        .args(["echo", &port.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn the echo peer")
+}
+
+async fn latency(seconds: f64, floor: bool) {
     let port = free_local_port().unwrap();
-    let mut daemon = spawn_daemon(port, 16);
+    let mut daemon = if floor {
+        spawn_echo(port)
+    } else {
+        spawn_daemon(port, 16)
+    };
     let session = open(port, None).await;
     wait_connected(&session).await;
     let model = Model::from_json(
@@ -218,7 +264,12 @@ async fn latency(seconds: f64) {
         }
     }
     println!(
-        "latency: 1 stream at 10 Hz, {n} measurements put, {} estimates received",
+        "{}: 1 stream at 10 Hz, {n} measurements put, {} estimates received",
+        if floor {
+            "floor (echo peer, no daemon)"
+        } else {
+            "latency"
+        },
         got.len()
     );
     println!("  {}", summary("put → estimate", total.clone()));
@@ -488,13 +539,19 @@ fn main() {
         .unwrap();
     rt.block_on(async {
         match what.map(String::as_str) {
-            Some("latency") => latency(seconds.unwrap_or(31.4)).await,
+            Some("latency") => latency(seconds.unwrap_or(31.4), false).await,
+            Some("floor") => latency(seconds.unwrap_or(31.4), true).await,
+            Some("echo") => {
+                let port = args.iter().find_map(|a| a.parse().ok()).expect("echo PORT");
+                echo(port).await
+            }
             Some("capacity") => capacity(&ks, seconds.unwrap_or(15.0), stagger).await,
             None => {
-                latency(seconds.unwrap_or(31.4)).await;
+                latency(seconds.unwrap_or(31.4), true).await;
+                latency(seconds.unwrap_or(31.4), false).await;
                 capacity(&ks, seconds.unwrap_or(15.0), stagger).await;
             }
-            Some(other) => panic!("unknown benchmark {other}: latency or capacity"),
+            Some(other) => panic!("unknown benchmark {other}: latency, floor or capacity"),
         }
     });
 }
