@@ -425,6 +425,28 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
                 .map(|e| e.duration_since(*m).as_secs_f64() * 1e3)
         })
         .collect();
+    // p99 by whole second of t: where in the scenario the slow estimates are.
+    let mut by_second: std::collections::BTreeMap<i64, Vec<f64>> = Default::default();
+    for ((stream, t), m) in meas.iter() {
+        let tt = f64::from_bits(*t);
+        if tt < 3.5 {
+            continue;
+        }
+        if let Some(e) = est.get(&(stream.clone(), *t)) {
+            by_second
+                .entry(tt.floor() as i64)
+                .or_default()
+                .push(e.duration_since(*m).as_secs_f64() * 1e3);
+        }
+    }
+    let line: Vec<String> = by_second
+        .iter_mut()
+        .map(|(sec, v)| {
+            v.sort_by(f64::total_cmp);
+            format!("{sec}s {:.1}", quantile(v, 0.99))
+        })
+        .collect();
+    eprintln!("  K = {k}: p99 ms by second of t: {}", line.join(", "));
     lat.sort_by(f64::total_cmp);
     if lat.is_empty() {
         eprintln!(

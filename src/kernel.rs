@@ -112,6 +112,34 @@ fn store_gaussian<const N: usize>(
     store(&mut g.p, p);
 }
 
+/// A · B of stack matrices, always inlined (so that it is vectorised in the AVX2 variant:
+/// nalgebra's generic product is an out-of-line call the kernel spent a quarter of its
+/// instructions in). The same operations in the same order as nalgebra's product — column j is
+/// a₀ b₀ⱼ + a₁ b₁ⱼ + … summed over the inner index in order — so the results are bit-identical.
+#[inline(always)]
+fn mm<const A: usize, const B: usize, const C: usize>(
+    a: &SMatrix<f64, A, B>,
+    b: &SMatrix<f64, B, C>,
+) -> SMatrix<f64, A, C> {
+    // Column-major arrays: a.data.0[k] is column k of a.
+    let (a, b) = (&a.data.0, &b.data.0);
+    let mut out = [[0.0; A]; C];
+    if B == 0 {
+        return SMatrix::from_data(nalgebra::ArrayStorage(out));
+    }
+    for (o, bj) in out.iter_mut().zip(b) {
+        for (oi, ai) in o.iter_mut().zip(&a[0]) {
+            *oi = ai * bj[0];
+        }
+        for (ak, bkj) in a.iter().zip(bj).skip(1) {
+            for (oi, ai) in o.iter_mut().zip(ak) {
+                *oi += ai * bkj;
+            }
+        }
+    }
+    SMatrix::from_data(nalgebra::ArrayStorage(out))
+}
+
 /// Records sample `k`'s Φ in the trace (growing it by at most one entry).
 fn store_phi<const N: usize>(out: &mut Vec<DMatrix<f64>>, k: usize, phi: &SMatrix<f64, N, N>) {
     if out.len() <= k {
@@ -171,6 +199,7 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
     let c: SMatrix<f64, R, N> = s(&sys.c);
     let dm: SMatrix<f64, R, M> = s(&sys.d);
     let rm: SMatrix<f64, R, R> = s(&sys.r);
+    let ct = c.transpose();
     let mut enters = [Enters::default(); MAX_PARAMS];
     for (i, e) in enters.iter_mut().enumerate().take(k) {
         for dd in pass.dsteps {
@@ -224,22 +253,22 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             let du = u_next - u_prev;
             let phi_t = st.phi.transpose();
             // P Φᵀ is shared by the predicted covariance and every ∂Φ P Φᵀ term.
-            let p_phit = p * phi_t;
+            let p_phit = mm(&p, &phi_t);
             for i in 0..k {
                 let (dphi, dgamma, dlambda, dqd) = &st.d[i];
                 let e = enters[i];
-                let mut dxi = st.phi * dx[i];
-                let mut dpi = st.phi * dp[i] * phi_t;
+                let mut dxi = mm(&st.phi, &dx[i]);
+                let mut dpi = mm(&mm(&st.phi, &dp[i]), &phi_t);
                 if e.phi {
-                    dxi += dphi * x;
-                    let dphi_p_phit = dphi * p_phit;
+                    dxi += mm(dphi, &x);
+                    let dphi_p_phit = mm(dphi, &p_phit);
                     dpi += dphi_p_phit + dphi_p_phit.transpose();
                 }
                 if e.gamma {
-                    dxi += dgamma * u_prev;
+                    dxi += mm(dgamma, &u_prev);
                 }
                 if e.lambda && hold == Hold::Foh {
-                    dxi += dlambda * du;
+                    dxi += mm(dlambda, &du);
                 }
                 if e.qd {
                     dpi += dqd;
@@ -248,11 +277,11 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
                 dx[i] = dxi;
                 dp[i] = dpi;
             }
-            x = st.phi * x + st.gamma * u_prev;
+            x = mm(&st.phi, &x) + mm(&st.gamma, &u_prev);
             if hold == Hold::Foh {
-                x += st.lambda * du;
+                x += mm(&st.lambda, &du);
             }
-            p = st.phi * p_phit + st.qd;
+            p = mm(&st.phi, &p_phit) + st.qd;
             sym(&mut p);
             if let Some(tr) = trace.as_deref_mut() {
                 store_phi(&mut tr.phi, step, &st.phi);
@@ -264,13 +293,13 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             store_gaussian(&mut tr.predicted, step, &x, &p);
         }
         let y = SVector::<f64, R>::from_fn(|j, _| span.y[step * R + j]);
-        let innov = y - c * x - dm * u_next;
-        let pct = p * c.transpose();
-        let s_mat = c * pct + rm;
+        let innov = y - mm(&c, &x) - mm(&dm, &u_next);
+        let pct = mm(&p, &ct);
+        let s_mat = mm(&c, &pct) + rm;
         let chol = s_mat.cholesky().ok_or(FilterError::NotPositiveDefinite)?;
         // S⁻¹ once (R × R): every solve of the pass becomes a small product.
         let s_inv = chol.inverse();
-        let s_inv_r = s_inv * innov;
+        let s_inv_r = mm(&s_inv, &innov);
         let term = innovation_nll(
             innov.dot(&s_inv_r),
             chol.l_dirty().diagonal().iter().copied(),
@@ -279,21 +308,21 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
         if !term.is_finite() {
             return Err(FilterError::NonFinite);
         }
-        let gain = pct * s_inv;
+        let gain = mm(&pct, &s_inv);
         let counts = step >= span.nll_from;
         for i in 0..k {
             let e = enters[i];
-            let mut dri = -(c * dx[i]);
-            let mut rhs = dp[i] * c.transpose();
-            let mut dsi = c * rhs;
+            let mut dri = -mm(&c, &dx[i]);
+            let mut rhs = mm(&dp[i], &ct);
+            let mut dsi = mm(&c, &rhs);
             if e.c {
-                dri -= dc[i] * x;
-                let dc_pct = dc[i] * pct;
+                dri -= mm(&dc[i], &x);
+                let dc_pct = mm(&dc[i], &pct);
                 dsi += dc_pct + dc_pct.transpose();
-                rhs += p * dc[i].transpose();
+                rhs += mm(&p, &dc[i].transpose());
             }
             if e.d {
-                dri -= dd[i] * u_next;
+                dri -= mm(&dd[i], &u_next);
             }
             if e.r {
                 dsi += dr_mat[i];
@@ -301,16 +330,17 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             if counts {
                 // tr(S⁻¹ ∂S) for symmetric S⁻¹ and ∂S: the sum of their elementwise product.
                 let tr = s_inv.component_mul(&dsi).sum();
-                grad[i] += s_inv_r.dot(&dri) - 0.5 * s_inv_r.dot(&(dsi * s_inv_r)) + 0.5 * tr;
+                grad[i] += s_inv_r.dot(&dri) - 0.5 * s_inv_r.dot(&mm(&dsi, &s_inv_r)) + 0.5 * tr;
                 sens_r[i] = dri;
                 sens_s[i] = dsi;
             }
-            rhs -= gain * dsi;
-            let dk = rhs * s_inv;
-            dx[i] += dk * innov + gain * dri;
+            rhs -= mm(&gain, &dsi);
+            let dk = mm(&rhs, &s_inv);
+            dx[i] += mm(&dk, &innov) + mm(&gain, &dri);
             // ∂K S Kᵀ = rhs S⁻¹ S Kᵀ = rhs Kᵀ.
-            let dk_s_kt = rhs * gain.transpose();
-            let mut dpi = dp[i] - dk_s_kt - dk_s_kt.transpose() - gain * dsi * gain.transpose();
+            let gain_t = gain.transpose();
+            let dk_s_kt = mm(&rhs, &gain_t);
+            let mut dpi = dp[i] - dk_s_kt - dk_s_kt.transpose() - mm(&mm(&gain, &dsi), &gain_t);
             sym(&mut dpi);
             dp[i] = dpi;
         }
@@ -319,12 +349,12 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             if let Some(f) = fisher.as_deref_mut() {
                 let mut si_s = [SMatrix::<f64, R, R>::zeros(); MAX_PARAMS];
                 for i in 0..k {
-                    si_s[i] = s_inv * sens_s[i];
+                    si_s[i] = mm(&s_inv, &sens_s[i]);
                 }
                 for i in 0..k {
-                    let si_r = s_inv * sens_r[i];
+                    let si_r = mm(&s_inv, &sens_r[i]);
                     for j in 0..=i {
-                        let v = sens_r[j].dot(&si_r) + 0.5 * (si_s[i] * si_s[j]).trace();
+                        let v = sens_r[j].dot(&si_r) + 0.5 * mm(&si_s[i], &si_s[j]).trace();
                         f[(i, j)] += v;
                         if i != j {
                             f[(j, i)] += v;
@@ -334,9 +364,10 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             }
         }
         // Joseph-form update, as in `filter::update`.
-        x += gain * innov;
-        let ikc = SMatrix::<f64, N, N>::identity() - gain * c;
-        p = ikc * p * ikc.transpose() + gain * rm * gain.transpose();
+        x += mm(&gain, &innov);
+        let ikc = SMatrix::<f64, N, N>::identity() - mm(&gain, &c);
+        let gain_t = gain.transpose();
+        p = mm(&mm(&ikc, &p), &ikc.transpose()) + mm(&mm(&gain, &rm), &gain_t);
         sym(&mut p);
         if let Some(tr) = trace.as_deref_mut() {
             store_gaussian(&mut tr.filtered, step, &x, &p);
