@@ -152,6 +152,9 @@ fn bench_smoother(c: &mut Criterion) {
     c.bench_function("RTS smoother (N = 30)", |b| {
         b.iter(|| kfml::smoother::rts(black_box(&trace), 0))
     });
+    c.bench_function("RTS smoother, means only (N = 30)", |b| {
+        b.iter(|| kfml::smoother::rts_means(black_box(&trace), 0))
+    });
 }
 
 criterion_group!(

@@ -711,12 +711,9 @@ impl Estimator {
             )
             .ok()?;
         let last = self.trace.filtered.last()?.clone();
-        let smoothed = self.cfg.smooth.then(|| {
-            let sm = smoother::rts(&self.trace, w.nll_from);
-            Smoothed {
-                t: w.t[w.nll_from..].to_vec(),
-                x: sm.iter().map(|g| g.x.iter().copied().collect()).collect(),
-            }
+        let smoothed = self.cfg.smooth.then(|| Smoothed {
+            t: w.t[w.nll_from..].to_vec(),
+            x: smoother::rts_means(&self.trace, w.nll_from),
         });
         Some((last, smoothed))
     }

@@ -10,6 +10,43 @@ use nalgebra::{Const, DMatrix, DVector, DefaultAllocator, Dim, Dyn, OMatrix, OVe
 use crate::filter::Gaussian;
 use crate::likelihood::Trace;
 
+/// Runs `$body` with `$n` the trace's state dimension as a nalgebra dimension (stack sizes up
+/// to 6).
+macro_rules! by_dim {
+    ($trace:expr, |$n:ident| $body:expr) => {
+        match $trace.filtered.first().map_or(0, |g| g.x.len()) {
+            1 => {
+                let $n = Const::<1>;
+                $body
+            }
+            2 => {
+                let $n = Const::<2>;
+                $body
+            }
+            3 => {
+                let $n = Const::<3>;
+                $body
+            }
+            4 => {
+                let $n = Const::<4>;
+                $body
+            }
+            5 => {
+                let $n = Const::<5>;
+                $body
+            }
+            6 => {
+                let $n = Const::<6>;
+                $body
+            }
+            d => {
+                let $n = Dyn(d);
+                $body
+            }
+        }
+    };
+}
+
 /// Smoothed estimates of the trace's samples `from..` (all of them for `from = 0`).
 ///
 /// P⁻ is factored by Cholesky; where it is not positive definite the smoother falls back to
@@ -17,34 +54,57 @@ use crate::likelihood::Trace;
 /// once over nalgebra's dimension types: on stack matrices for small state dimensions, on heap
 /// matrices otherwise.
 pub fn rts(trace: &Trace, from: usize) -> Vec<Gaussian> {
-    let n = trace.filtered.first().map_or(0, |g| g.x.len());
-    match n {
-        1 => rts_in(trace, from, Const::<1>),
-        2 => rts_in(trace, from, Const::<2>),
-        3 => rts_in(trace, from, Const::<3>),
-        4 => rts_in(trace, from, Const::<4>),
-        5 => rts_in(trace, from, Const::<5>),
-        6 => rts_in(trace, from, Const::<6>),
-        _ => rts_in(trace, from, Dyn(n)),
-    }
+    let mut out: Vec<Gaussian> = trace.filtered.get(from..).unwrap_or_default().to_vec();
+    by_dim!(trace, |n| rts_in(trace, from, n, true, |i, x, p| {
+        let g = &mut out[i];
+        g.x.iter_mut().zip(x.iter()).for_each(|(d, s)| *d = *s);
+        if let Some(p) = p {
+            g.p.iter_mut().zip(p.iter()).for_each(|(d, s)| *d = *s);
+        }
+    }));
+    out
 }
 
-fn rts_in<D: Dim>(trace: &Trace, from: usize, n: D) -> Vec<Gaussian>
-where
+/// The smoothed means alone of the trace's samples `from..`: the mean recursion needs the
+/// gains but not the smoothed covariances, so these are skipped; the means are those of
+/// [`rts`], bit for bit. What an estimate publishes (`smoothed.x`).
+pub fn rts_means(trace: &Trace, from: usize) -> Vec<Vec<f64>> {
+    let mut out: Vec<Vec<f64>> = trace
+        .filtered
+        .get(from..)
+        .unwrap_or_default()
+        .iter()
+        .map(|g| g.x.iter().copied().collect())
+        .collect();
+    by_dim!(trace, |n| rts_in(trace, from, n, false, |i, x, _| {
+        out[i].iter_mut().zip(x.iter()).for_each(|(d, s)| *d = *s);
+    }));
+    out
+}
+
+/// The backward recursion from the newest sample; `visit(i, x, P)` receives the smoothed
+/// estimate of sample `from + i` wherever it differs from the filtered one (P only with
+/// `covariances`).
+fn rts_in<D: Dim>(
+    trace: &Trace,
+    from: usize,
+    n: D,
+    covariances: bool,
+    mut visit: impl FnMut(usize, &OVector<f64, D>, Option<&OMatrix<f64, D, D>>),
+) where
     DefaultAllocator: Allocator<D, D> + Allocator<D>,
 {
     let len = trace.filtered.len();
     if len == 0 || from >= len {
-        return vec![];
+        return;
     }
     let mat = |m: &DMatrix<f64>| OMatrix::<f64, D, D>::from_fn_generic(n, n, |i, j| m[(i, j)]);
     let vec = |v: &DVector<f64>| OVector::<f64, D>::from_fn_generic(n, Const::<1>, |i, _| v[i]);
     // Backwards from the newest sample, whose smoothed estimate is the filtered one.
     let last = &trace.filtered[len - 1];
-    let (mut xs, mut ps) = (vec(&last.x), mat(&last.p));
-    let mut out: Vec<Gaussian> = trace.filtered[from..].to_vec();
+    let mut xs = vec(&last.x);
+    let mut ps = covariances.then(|| mat(&last.p));
     for k in (from..len - 1).rev() {
-        let i = k - from;
         let filt = &trace.filtered[k];
         let pred = &trace.predicted[k + 1];
         let (fx, fp) = (vec(&filt.x), mat(&filt.p));
@@ -52,27 +112,27 @@ where
         let Some(chol) = mat(&pred.p).cholesky() else {
             // No gain at this sample: the filtered estimate stands (and seeds the next one).
             xs = fx;
-            ps = fp;
+            ps = covariances.then_some(fp);
             continue;
         };
         let l = chol.solve(&(mat(&trace.phi[k + 1]) * &fp)).transpose();
         let x = &fx + &l * (&xs - vec(&pred.x));
-        let mut p = &fp + &l * (&ps - mat(&pred.p)) * l.transpose();
-        let nn = p.nrows();
-        for a in 0..nn {
-            for b in 0..a {
-                let v = 0.5 * (p[(a, b)] + p[(b, a)]);
-                p[(a, b)] = v;
-                p[(b, a)] = v;
+        let p = ps.as_ref().map(|ps| {
+            let mut p = &fp + &l * (ps - mat(&pred.p)) * l.transpose();
+            let nn = p.nrows();
+            for a in 0..nn {
+                for b in 0..a {
+                    let v = 0.5 * (p[(a, b)] + p[(b, a)]);
+                    p[(a, b)] = v;
+                    p[(b, a)] = v;
+                }
             }
-        }
-        let g = &mut out[i];
-        g.x.iter_mut().zip(x.iter()).for_each(|(d, s)| *d = *s);
-        g.p.iter_mut().zip(p.iter()).for_each(|(d, s)| *d = *s);
+            p
+        });
+        visit(k - from, &x, p.as_ref());
         xs = x;
         ps = p;
     }
-    out
 }
 
 #[cfg(test)]
@@ -115,6 +175,32 @@ mod tests {
             assert!((sm[i].x[0] - mean[i]).abs() < 1e-12, "x {i}");
             assert!((sm[i].p[(0, 0)] - cov[(i, i)]).abs() < 1e-12, "P {i}");
         }
+    }
+
+    #[test]
+    fn the_means_alone_equal_the_full_smoother_bit_for_bit() {
+        let model = robot();
+        let data = case_data("a");
+        let mut lik = WindowLikelihood::new(&model);
+        let prior = WindowPrior::initial(&model);
+        let mut trace = Trace::default();
+        let span = Span {
+            t: &data.t[..60],
+            u: &data.u[..60],
+            y: &data.y[..120],
+            nll_from: 0,
+        };
+        lik.nll(&model, &[1.2, 3.0], &prior, span, Some(&mut trace))
+            .unwrap();
+        for from in [0, 30, 59] {
+            let full = rts(&trace, from);
+            let means = rts_means(&trace, from);
+            assert_eq!(means.len(), 60 - from);
+            for (g, m) in full.iter().zip(&means) {
+                assert_eq!(g.x.as_slice(), m.as_slice());
+            }
+        }
+        assert!(rts_means(&trace, 60).is_empty());
     }
 
     #[test]
