@@ -10,43 +10,6 @@ use nalgebra::{Const, DMatrix, DVector, DefaultAllocator, Dim, Dyn, OMatrix, OVe
 use crate::filter::Gaussian;
 use crate::likelihood::Trace;
 
-/// Runs `$body` with `$n` the trace's state dimension as a nalgebra dimension (stack sizes up
-/// to 6).
-macro_rules! by_dim {
-    ($trace:expr, |$n:ident| $body:expr) => {
-        match $trace.filtered.first().map_or(0, |g| g.x.len()) {
-            1 => {
-                let $n = Const::<1>;
-                $body
-            }
-            2 => {
-                let $n = Const::<2>;
-                $body
-            }
-            3 => {
-                let $n = Const::<3>;
-                $body
-            }
-            4 => {
-                let $n = Const::<4>;
-                $body
-            }
-            5 => {
-                let $n = Const::<5>;
-                $body
-            }
-            6 => {
-                let $n = Const::<6>;
-                $body
-            }
-            d => {
-                let $n = Dyn(d);
-                $body
-            }
-        }
-    };
-}
-
 /// Smoothed estimates of the trace's samples `from..` (all of them for `from = 0`).
 ///
 /// P⁻ is factored by Cholesky; where it is not positive definite the smoother falls back to
@@ -55,13 +18,13 @@ macro_rules! by_dim {
 /// matrices otherwise.
 pub fn rts(trace: &Trace, from: usize) -> Vec<Gaussian> {
     let mut out: Vec<Gaussian> = trace.filtered.get(from..).unwrap_or_default().to_vec();
-    by_dim!(trace, |n| rts_in(trace, from, n, true, |i, x, p| {
+    backward(trace, from, true, &mut |i, x, p| {
         let g = &mut out[i];
-        g.x.iter_mut().zip(x.iter()).for_each(|(d, s)| *d = *s);
+        g.x.as_mut_slice().copy_from_slice(x);
         if let Some(p) = p {
-            g.p.iter_mut().zip(p.iter()).for_each(|(d, s)| *d = *s);
+            g.p.as_mut_slice().copy_from_slice(p);
         }
-    }));
+    });
     out
 }
 
@@ -76,22 +39,31 @@ pub fn rts_means(trace: &Trace, from: usize) -> Vec<Vec<f64>> {
         .iter()
         .map(|g| g.x.iter().copied().collect())
         .collect();
-    by_dim!(trace, |n| rts_in(trace, from, n, false, |i, x, _| {
-        out[i].iter_mut().zip(x.iter()).for_each(|(d, s)| *d = *s);
-    }));
+    backward(trace, from, false, &mut |i, x, _| out[i].copy_from_slice(x));
     out
+}
+
+/// What [`backward`] hands on: sample index from `from`, smoothed x, smoothed P (column-major).
+type Visit<'a> = dyn FnMut(usize, &[f64], Option<&[f64]>) + 'a;
+
+/// [`rts_in`] on stack matrices for state dimensions up to 6, on heap matrices above.
+fn backward(trace: &Trace, from: usize, covariances: bool, visit: &mut Visit<'_>) {
+    match trace.filtered.first().map_or(0, |g| g.x.len()) {
+        1 => rts_in(trace, from, Const::<1>, covariances, visit),
+        2 => rts_in(trace, from, Const::<2>, covariances, visit),
+        3 => rts_in(trace, from, Const::<3>, covariances, visit),
+        4 => rts_in(trace, from, Const::<4>, covariances, visit),
+        5 => rts_in(trace, from, Const::<5>, covariances, visit),
+        6 => rts_in(trace, from, Const::<6>, covariances, visit),
+        n => rts_in(trace, from, Dyn(n), covariances, visit),
+    }
 }
 
 /// The backward recursion from the newest sample; `visit(i, x, P)` receives the smoothed
 /// estimate of sample `from + i` wherever it differs from the filtered one (P only with
 /// `covariances`).
-fn rts_in<D: Dim>(
-    trace: &Trace,
-    from: usize,
-    n: D,
-    covariances: bool,
-    mut visit: impl FnMut(usize, &OVector<f64, D>, Option<&OMatrix<f64, D, D>>),
-) where
+fn rts_in<D: Dim>(trace: &Trace, from: usize, n: D, covariances: bool, visit: &mut Visit<'_>)
+where
     DefaultAllocator: Allocator<D, D> + Allocator<D>,
 {
     let len = trace.filtered.len();
@@ -129,7 +101,7 @@ fn rts_in<D: Dim>(
             }
             p
         });
-        visit(k - from, &x, p.as_ref());
+        visit(k - from, x.as_slice(), p.as_ref().map(|p| p.as_slice()));
         xs = x;
         ps = p;
     }
