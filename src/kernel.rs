@@ -309,6 +309,7 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             return Err(FilterError::NonFinite);
         }
         let gain = mm(&pct, &s_inv);
+        let gain_t = gain.transpose();
         let counts = step >= span.nll_from;
         for i in 0..k {
             let e = enters[i];
@@ -338,7 +339,6 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             let dk = mm(&rhs, &s_inv);
             dx[i] += mm(&dk, &innov) + mm(&gain, &dri);
             // ∂K S Kᵀ = rhs S⁻¹ S Kᵀ = rhs Kᵀ.
-            let gain_t = gain.transpose();
             let dk_s_kt = mm(&rhs, &gain_t);
             let mut dpi = dp[i] - dk_s_kt - dk_s_kt.transpose() - mm(&mm(&gain, &dsi), &gain_t);
             sym(&mut dpi);
@@ -366,7 +366,6 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
         // Joseph-form update, as in `filter::update`.
         x += mm(&gain, &innov);
         let ikc = SMatrix::<f64, N, N>::identity() - mm(&gain, &c);
-        let gain_t = gain.transpose();
         p = mm(&mm(&ikc, &p), &ikc.transpose()) + mm(&mm(&gain, &rm), &gain_t);
         sym(&mut p);
         if let Some(tr) = trace.as_deref_mut() {

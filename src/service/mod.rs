@@ -9,7 +9,7 @@
 //!    logged (rate-limited) and changes nothing; an accepted one goes into its stream's queue.
 //!    No fit ever runs here (a few µs per sample); a timer task releases the measurements
 //!    whose input wait is over and evicts idle streams;
-//! 3. a stream with queued work is queued for the `workers` fit threads ([`pool`]; streams take
+//! 3. a stream with queued work is queued for the `workers` fit threads (streams take
 //!    turns), and one of them runs its whole queue ([`stream`]): older samples fitted while
 //!    they have waited less than `catch_up`, else stepped without a fit, every estimate
 //!    published in `seq` order through a [`sink::Sink`] (Zenoh: `<prefix>/<stream>/estimate`,
@@ -42,7 +42,7 @@ use std::collections::hash_map::RandomState;
 use std::collections::{BinaryHeap, HashMap, HashSet};
 use std::future::Future;
 use std::hash::BuildHasher;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
@@ -173,8 +173,6 @@ pub struct Daemon {
     owns_session: bool,
     registry: Arc<Registry>,
     receiver: Arc<Mutex<Receiver>>,
-    /// Woken when the receiver arms an earlier input-wait deadline.
-    timer: Arc<Notify>,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     queryable: Queryable,
     daemon_queryable: Queryable,
@@ -217,21 +215,18 @@ impl Daemon {
             started: Instant::now(),
             zid: session.zid().to_string(),
         });
-        let abort = Arc::new(AtomicBool::new(false));
-        let timer = Arc::new(Notify::new());
         let receiver = Arc::new(Mutex::new(Receiver {
-            pool: Arc::new(FitPool::start(config.workers, sink, abort.clone())?),
+            pool: Arc::new(FitPool::start(config.workers, sink)?),
             config: config.clone(),
             registry: registry.clone(),
             streams: HashMap::new(),
             refused_ids: HashSet::new(),
             id_hasher: RandomState::new(),
             deadlines: BinaryHeap::new(),
-            timer: timer.clone(),
+            timer: Arc::new(Notify::new()),
             bad_key_log: RateLimit::default(),
             refused_log: RateLimit::default(),
             ready: Vec::new(),
-            abort,
             closed: false,
         }));
         let mut subscribers = Vec::new();
@@ -272,7 +267,6 @@ impl Daemon {
             owns_session: false,
             registry,
             receiver,
-            timer,
             subscribers,
             queryable,
             daemon_queryable,
@@ -292,7 +286,6 @@ impl Daemon {
             owns_session,
             registry,
             receiver,
-            timer,
             subscribers,
             queryable,
             daemon_queryable,
@@ -309,7 +302,7 @@ impl Daemon {
             registry.clone(),
             info,
         ));
-        let timer_task = tokio::spawn(keep_time(receiver.clone(), timer, config.idle_timeout));
+        let timer_task = tokio::spawn(keep_time(receiver.clone(), config.idle_timeout));
         shutdown.await;
 
         info!("shutting down: no more samples; finishing the fits in flight");
@@ -319,16 +312,16 @@ impl Daemon {
             }
         }
         timer_task.abort();
-        let (pool, abort) = {
+        let pool = {
             let mut rx = lock(&receiver);
             // A callback still running past the undeclaration finds the receiver closed.
             rx.closed = true;
             rx.flush();
-            (rx.pool.clone(), rx.abort.clone())
+            rx.pool.clone()
         };
         if !pool.wait_idle(config.drain_timeout).await {
             // Queued measurements are dropped from here on; the fits in flight complete.
-            abort.store(true, Ordering::Relaxed);
+            pool.abort();
             if !pool.wait_idle(ABORT_GRACE).await {
                 error!("fits still running {ABORT_GRACE:?} past the drain timeout; leaving them");
             }
@@ -366,7 +359,8 @@ impl Daemon {
 }
 
 /// Releases the measurements whose input wait is over, and evicts idle streams, until aborted.
-async fn keep_time(receiver: Arc<Mutex<Receiver>>, wake: Arc<Notify>, idle: Option<Duration>) {
+async fn keep_time(receiver: Arc<Mutex<Receiver>>, idle: Option<Duration>) {
+    let wake = lock(&receiver).timer.clone();
     // The idle scan runs a few times per idle period (at most every second).
     let scan = idle.map_or(Duration::from_secs(3600), |d| {
         (d / 4).clamp(Duration::from_millis(10), Duration::from_secs(1))
@@ -438,8 +432,6 @@ struct Receiver {
     bad_key_log: RateLimit,
     refused_log: RateLimit,
     ready: Vec<Ready>,
-    /// Set at shutdown once the drain timeout passed: queued work is dropped.
-    abort: Arc<AtomicBool>,
     /// Set at shutdown: samples are ignored.
     closed: bool,
 }

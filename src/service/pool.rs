@@ -61,15 +61,18 @@ impl Ready {
 /// queue is empty.
 pub(crate) struct FitPool {
     ready: Arc<Ready>,
+    /// Set by [`FitPool::abort`]: the workers drop the queued work.
+    abort: Arc<AtomicBool>,
 }
 
 impl FitPool {
-    /// Starts `workers` (≥ 1) threads publishing through `sink`; `abort` makes them drop the
-    /// queued work (shutdown past the drain timeout).
-    pub fn start(workers: usize, sink: Arc<dyn Sink>, abort: Arc<AtomicBool>) -> Result<FitPool> {
+    /// Starts `workers` (≥ 1) threads publishing through `sink`.
+    pub fn start(workers: usize, sink: Arc<dyn Sink>) -> Result<FitPool> {
         let ready = Arc::new(Ready::default());
+        let abort = Arc::new(AtomicBool::new(false));
         let pool = FitPool {
             ready: ready.clone(),
+            abort: abort.clone(),
         };
         for i in 0..workers.max(1) {
             let (ready, sink, abort) = (ready.clone(), sink.clone(), abort.clone());
@@ -105,6 +108,12 @@ impl FitPool {
             }
             tokio::time::sleep(IDLE_POLL).await;
         }
+    }
+
+    /// From now on the workers drop the queued measurements (counted; a fit in flight
+    /// completes): shutdown past the drain timeout.
+    pub fn abort(&self) {
+        self.abort.store(true, Ordering::Relaxed);
     }
 
     /// Lets the workers finish what is queued, then stop.
