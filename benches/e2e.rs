@@ -446,7 +446,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
             format!("{sec}s {:.1}", quantile(v, 0.99))
         })
         .collect();
-    eprintln!("  K = {k}: p99 ms by second of t: {}", line.join(", "));
+    println!("  K = {k}: p99 ms by second of t: {}", line.join(", "));
     lat.sort_by(f64::total_cmp);
     if lat.is_empty() {
         eprintln!(
