@@ -149,12 +149,11 @@ mod tests {
         }
     }
 
-    #[test]
-    fn the_means_alone_equal_the_full_smoother_bit_for_bit() {
+    /// The filter's trace over the first 60 samples of case a at `p`, from (x0, P0).
+    fn robot_trace(p: &[f64]) -> Trace {
         let model = robot();
         let data = case_data("a");
         let mut lik = WindowLikelihood::new(&model);
-        let prior = WindowPrior::initial(&model);
         let mut trace = Trace::default();
         let span = Span {
             t: &data.t[..60],
@@ -162,8 +161,20 @@ mod tests {
             y: &data.y[..120],
             nll_from: 0,
         };
-        lik.nll(&model, &[1.2, 3.0], &prior, span, Some(&mut trace))
-            .unwrap();
+        lik.nll(
+            &model,
+            p,
+            &WindowPrior::initial(&model),
+            span,
+            Some(&mut trace),
+        )
+        .unwrap();
+        trace
+    }
+
+    #[test]
+    fn the_means_alone_equal_the_full_smoother_bit_for_bit() {
+        let trace = robot_trace(&[1.2, 3.0]);
         for from in [0, 30, 59] {
             let full = rts(&trace, from);
             let means = rts_means(&trace, from);
@@ -177,19 +188,8 @@ mod tests {
 
     #[test]
     fn smoothing_the_robot_window_reduces_the_error_of_the_flexible_states() {
-        let model = robot();
         let data = case_data("a");
-        let mut lik = WindowLikelihood::new(&model);
-        let prior = WindowPrior::initial(&model);
-        let mut trace = Trace::default();
-        let span = Span {
-            t: &data.t[..60],
-            u: &data.u[..60],
-            y: &data.y[..120],
-            nll_from: 0,
-        };
-        lik.nll(&model, &[1.0, 1.0], &prior, span, Some(&mut trace))
-            .unwrap();
+        let trace = robot_trace(&[1.0, 1.0]);
         let sm = rts(&trace, 30);
         assert_eq!(sm.len(), 30);
         let x = data.x.as_ref().unwrap();
