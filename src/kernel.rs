@@ -114,10 +114,11 @@ fn store_gaussian<const N: usize>(
 
 /// A · B of stack matrices, always inlined (so that it is vectorised in the AVX2 variant:
 /// nalgebra's generic product is an out-of-line call the kernel spent a quarter of its
-/// instructions in). The same operations in the same order as nalgebra's product — column j is
-/// a₀ b₀ⱼ + a₁ b₁ⱼ + … summed over the inner index in order — so the results are bit-identical.
+/// instructions in). Column j is a₀ b₀ⱼ + a₁ b₁ⱼ + … summed over the inner index in order, as in
+/// nalgebra's product; with `FMA` each step is one fused multiply-add (one rounding instead of
+/// two), without it the operations and results are nalgebra's, bit for bit.
 #[inline(always)]
-fn mm<const A: usize, const B: usize, const C: usize>(
+fn mm_with<const FMA: bool, const A: usize, const B: usize, const C: usize>(
     a: &SMatrix<f64, A, B>,
     b: &SMatrix<f64, B, C>,
 ) -> SMatrix<f64, A, C> {
@@ -127,13 +128,17 @@ fn mm<const A: usize, const B: usize, const C: usize>(
     if B == 0 {
         return SMatrix::from_data(nalgebra::ArrayStorage(out));
     }
-    for (o, bj) in out.iter_mut().zip(b) {
-        for (oi, ai) in o.iter_mut().zip(&a[0]) {
-            *oi = ai * bj[0];
+    for j in 0..C {
+        for i in 0..A {
+            out[j][i] = a[0][i] * b[j][0];
         }
-        for (ak, bkj) in a.iter().zip(bj).skip(1) {
-            for (oi, ai) in o.iter_mut().zip(ak) {
-                *oi += ai * bkj;
+        for k in 1..B {
+            for i in 0..A {
+                out[j][i] = if FMA {
+                    a[k][i].mul_add(b[j][k], out[j][i])
+                } else {
+                    out[j][i] + a[k][i] * b[j][k]
+                };
             }
         }
     }
@@ -152,12 +157,17 @@ fn store_phi<const N: usize>(out: &mut Vec<DMatrix<f64>>, k: usize, phi: &SMatri
 /// and optionally the filter's trace (predicted and filtered estimates and Φ of every sample,
 /// written into `trace` reusing its storage).
 #[inline(always)]
-pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
+pub fn nll_grad_static<const FMA: bool, const N: usize, const M: usize, const R: usize>(
     pass: &Pass<'_>,
     grad: &mut [f64],
     mut fisher: Option<&mut DMatrix<f64>>,
     mut trace: Option<&mut Trace>,
 ) -> Result<f64, FilterError> {
+    macro_rules! mm {
+        ($a:expr, $b:expr) => {
+            mm_with::<FMA, _, _, _>($a, $b)
+        };
+    }
     let Pass {
         sys,
         dsys,
@@ -253,22 +263,22 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             let du = u_next - u_prev;
             let phi_t = st.phi.transpose();
             // P Φᵀ is shared by the predicted covariance and every ∂Φ P Φᵀ term.
-            let p_phit = mm(&p, &phi_t);
+            let p_phit = mm!(&p, &phi_t);
             for i in 0..k {
                 let (dphi, dgamma, dlambda, dqd) = &st.d[i];
                 let e = enters[i];
-                let mut dxi = mm(&st.phi, &dx[i]);
-                let mut dpi = mm(&mm(&st.phi, &dp[i]), &phi_t);
+                let mut dxi = mm!(&st.phi, &dx[i]);
+                let mut dpi = mm!(&mm!(&st.phi, &dp[i]), &phi_t);
                 if e.phi {
-                    dxi += mm(dphi, &x);
-                    let dphi_p_phit = mm(dphi, &p_phit);
+                    dxi += mm!(dphi, &x);
+                    let dphi_p_phit = mm!(dphi, &p_phit);
                     dpi += dphi_p_phit + dphi_p_phit.transpose();
                 }
                 if e.gamma {
-                    dxi += mm(dgamma, &u_prev);
+                    dxi += mm!(dgamma, &u_prev);
                 }
                 if e.lambda && hold == Hold::Foh {
-                    dxi += mm(dlambda, &du);
+                    dxi += mm!(dlambda, &du);
                 }
                 if e.qd {
                     dpi += dqd;
@@ -277,11 +287,11 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
                 dx[i] = dxi;
                 dp[i] = dpi;
             }
-            x = mm(&st.phi, &x) + mm(&st.gamma, &u_prev);
+            x = mm!(&st.phi, &x) + mm!(&st.gamma, &u_prev);
             if hold == Hold::Foh {
-                x += mm(&st.lambda, &du);
+                x += mm!(&st.lambda, &du);
             }
-            p = mm(&st.phi, &p_phit) + st.qd;
+            p = mm!(&st.phi, &p_phit) + st.qd;
             sym(&mut p);
             if let Some(tr) = trace.as_deref_mut() {
                 store_phi(&mut tr.phi, step, &st.phi);
@@ -293,13 +303,13 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             store_gaussian(&mut tr.predicted, step, &x, &p);
         }
         let y = SVector::<f64, R>::from_fn(|j, _| span.y[step * R + j]);
-        let innov = y - mm(&c, &x) - mm(&dm, &u_next);
-        let pct = mm(&p, &ct);
-        let s_mat = mm(&c, &pct) + rm;
+        let innov = y - mm!(&c, &x) - mm!(&dm, &u_next);
+        let pct = mm!(&p, &ct);
+        let s_mat = mm!(&c, &pct) + rm;
         let chol = s_mat.cholesky().ok_or(FilterError::NotPositiveDefinite)?;
         // S⁻¹ once (R × R): every solve of the pass becomes a small product.
         let s_inv = chol.inverse();
-        let s_inv_r = mm(&s_inv, &innov);
+        let s_inv_r = mm!(&s_inv, &innov);
         let term = innovation_nll(
             innov.dot(&s_inv_r),
             chol.l_dirty().diagonal().iter().copied(),
@@ -308,22 +318,22 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
         if !term.is_finite() {
             return Err(FilterError::NonFinite);
         }
-        let gain = mm(&pct, &s_inv);
+        let gain = mm!(&pct, &s_inv);
         let gain_t = gain.transpose();
         let counts = step >= span.nll_from;
         for i in 0..k {
             let e = enters[i];
-            let mut dri = -mm(&c, &dx[i]);
-            let mut rhs = mm(&dp[i], &ct);
-            let mut dsi = mm(&c, &rhs);
+            let mut dri = -mm!(&c, &dx[i]);
+            let mut rhs = mm!(&dp[i], &ct);
+            let mut dsi = mm!(&c, &rhs);
             if e.c {
-                dri -= mm(&dc[i], &x);
-                let dc_pct = mm(&dc[i], &pct);
+                dri -= mm!(&dc[i], &x);
+                let dc_pct = mm!(&dc[i], &pct);
                 dsi += dc_pct + dc_pct.transpose();
-                rhs += mm(&p, &dc[i].transpose());
+                rhs += mm!(&p, &dc[i].transpose());
             }
             if e.d {
-                dri -= mm(&dd[i], &u_next);
+                dri -= mm!(&dd[i], &u_next);
             }
             if e.r {
                 dsi += dr_mat[i];
@@ -331,16 +341,16 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             if counts {
                 // tr(S⁻¹ ∂S) for symmetric S⁻¹ and ∂S: the sum of their elementwise product.
                 let tr = s_inv.component_mul(&dsi).sum();
-                grad[i] += s_inv_r.dot(&dri) - 0.5 * s_inv_r.dot(&mm(&dsi, &s_inv_r)) + 0.5 * tr;
+                grad[i] += s_inv_r.dot(&dri) - 0.5 * s_inv_r.dot(&mm!(&dsi, &s_inv_r)) + 0.5 * tr;
                 sens_r[i] = dri;
                 sens_s[i] = dsi;
             }
-            rhs -= mm(&gain, &dsi);
-            let dk = mm(&rhs, &s_inv);
-            dx[i] += mm(&dk, &innov) + mm(&gain, &dri);
+            rhs -= mm!(&gain, &dsi);
+            let dk = mm!(&rhs, &s_inv);
+            dx[i] += mm!(&dk, &innov) + mm!(&gain, &dri);
             // ∂K S Kᵀ = rhs S⁻¹ S Kᵀ = rhs Kᵀ.
-            let dk_s_kt = mm(&rhs, &gain_t);
-            let mut dpi = dp[i] - dk_s_kt - dk_s_kt.transpose() - mm(&mm(&gain, &dsi), &gain_t);
+            let dk_s_kt = mm!(&rhs, &gain_t);
+            let mut dpi = dp[i] - dk_s_kt - dk_s_kt.transpose() - mm!(&mm!(&gain, &dsi), &gain_t);
             sym(&mut dpi);
             dp[i] = dpi;
         }
@@ -349,12 +359,12 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             if let Some(f) = fisher.as_deref_mut() {
                 let mut si_s = [SMatrix::<f64, R, R>::zeros(); MAX_PARAMS];
                 for i in 0..k {
-                    si_s[i] = mm(&s_inv, &sens_s[i]);
+                    si_s[i] = mm!(&s_inv, &sens_s[i]);
                 }
                 for i in 0..k {
-                    let si_r = mm(&s_inv, &sens_r[i]);
+                    let si_r = mm!(&s_inv, &sens_r[i]);
                     for j in 0..=i {
-                        let v = sens_r[j].dot(&si_r) + 0.5 * mm(&si_s[i], &si_s[j]).trace();
+                        let v = sens_r[j].dot(&si_r) + 0.5 * mm!(&si_s[i], &si_s[j]).trace();
                         f[(i, j)] += v;
                         if i != j {
                             f[(j, i)] += v;
@@ -364,9 +374,9 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
             }
         }
         // Joseph-form update, as in `filter::update`.
-        x += mm(&gain, &innov);
-        let ikc = SMatrix::<f64, N, N>::identity() - mm(&gain, &c);
-        p = mm(&mm(&ikc, &p), &ikc.transpose()) + mm(&mm(&gain, &rm), &gain_t);
+        x += mm!(&gain, &innov);
+        let ikc = SMatrix::<f64, N, N>::identity() - mm!(&gain, &c);
+        p = mm!(&mm!(&ikc, &p), &ikc.transpose()) + mm!(&mm!(&gain, &rm), &gain_t);
         sym(&mut p);
         if let Some(tr) = trace.as_deref_mut() {
             store_gaussian(&mut tr.filtered, step, &x, &p);
@@ -381,18 +391,19 @@ pub fn nll_grad_static<const N: usize, const M: usize, const R: usize>(
     Ok(nll)
 }
 
-/// [`nll_grad_static`] compiled for AVX2 (4 doubles per instruction in the small products);
-/// chosen at run time where the CPU has it. Same operations in the same order (no fused
-/// multiply-add), so the same numbers.
+/// [`nll_grad_static`] compiled for AVX2 and FMA (4 doubles per instruction in the small
+/// products, each multiply-add fused); chosen at run time where the CPU has both. Same
+/// operations in the same order; the fused products round once instead of twice, so results
+/// differ from the portable variant in the last bits only.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 fn nll_grad_avx2<const N: usize, const M: usize, const R: usize>(
     pass: &Pass<'_>,
     grad: &mut [f64],
     fisher: Option<&mut DMatrix<f64>>,
     trace: Option<&mut Trace>,
 ) -> Result<f64, FilterError> {
-    nll_grad_static::<N, M, R>(pass, grad, fisher, trace)
+    nll_grad_static::<true, N, M, R>(pass, grad, fisher, trace)
 }
 
 /// [`nll_grad_static`] in the best variant the CPU runs.
@@ -403,11 +414,11 @@ fn nll_grad_best<const N: usize, const M: usize, const R: usize>(
     trace: Option<&mut Trace>,
 ) -> Result<f64, FilterError> {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, the only requirement of the variant.
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA, the only requirements of the variant.
         return unsafe { nll_grad_avx2::<N, M, R>(pass, grad, fisher, trace) };
     }
-    nll_grad_static::<N, M, R>(pass, grad, fisher, trace)
+    nll_grad_static::<false, N, M, R>(pass, grad, fisher, trace)
 }
 
 /// Runs the static kernel when the model's (n, m, r) is one of the compiled sizes and it has at
