@@ -934,6 +934,31 @@ mod tests {
     }
 
     #[test]
+    fn the_fit_at_a_fault_onset_takes_few_filter_passes() {
+        // Case a, k = 101: the first window with the fault (θ 1 → 1.5, σ 1 → 10 at 10 s). The
+        // warm step from k = 100 is capped (σ̂ more than e² times too small); the capped step's
+        // line search and the Fisher information after it converge in 10 passes (17 with a
+        // plain BFGS), to the optimum: the same estimate as the slow heap path's to 1e-9.
+        let data = case_data("a");
+        let model = Arc::new(robot());
+        let cfg = EstimatorConfig::default();
+        let mut fast = Estimator::new("s", model.clone(), cfg.clone());
+        let mut slow = Estimator::new("s", model, cfg).heap_only();
+        for k in 0..=101 {
+            let a = fast.step_data(&data, k, true).unwrap();
+            let b = slow.step_data(&data, k, true).unwrap();
+            if k == 101 {
+                let f = a.fit.as_ref().unwrap();
+                assert!(f.converged && f.evaluations <= 12, "{f:?}");
+                assert!(a.parameters["sigma"] > 1.5, "{:?}", a.parameters);
+                for (x, y) in a.parameters.values().zip(b.parameters.values()) {
+                    assert!((x / y - 1.0).abs() < 1e-9, "{x} vs {y}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn stack_kernel_leaves_the_estimates_unchanged() {
         // The optimised path (stack kernel) against the heap path, whole sliding runs.
         for (case, n) in [("a", 30), ("b", 10)] {

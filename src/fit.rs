@@ -9,9 +9,11 @@
 //!
 //! Each parameter is optimised in the transform of its domain (log for positive, logistic for an
 //! interval, see [`Domain`]), so every trial point is admissible. The gradient is a central
-//! difference in z. The inverse Hessian at the optimum warm-starts the next window's BFGS
-//! together with the estimate itself, so a fit on a window that moved by one sample usually takes
-//! a handful of iterations.
+//! difference in z, or exact (forward sensitivities) where the model allows. The inverse Hessian
+//! at the optimum warm-starts the next window's BFGS together with the estimate itself, so a fit
+//! on a window that moved by one sample usually takes a handful of iterations. After a long step
+//! the inverse Fisher information at the new point replaces the BFGS matrix, and the difference
+//! Hessian made for the standard errors also gives a last Newton step from the BFGS point.
 
 use std::cell::{Cell, RefCell};
 use std::time::Instant;
@@ -70,8 +72,14 @@ pub struct FitResult {
     pub error: Option<String>,
 }
 
-/// One exact evaluation: (z, NLL, ∇_z NLL).
-type Evaluation = (Vec<f64>, f64, Vec<f64>);
+/// One exact evaluation at z: the NLL, its z-gradient and, when it was asked for, the Fisher
+/// information in z.
+struct Evaluation {
+    z: Vec<f64>,
+    nll: f64,
+    grad: Vec<f64>,
+    fisher: Option<DMatrix<f64>>,
+}
 
 /// The fit problem handed to argmin: NLL over z. All references, so the line search can work
 /// on a copy and the solver keeps the original if it fails.
@@ -86,9 +94,12 @@ struct Problem<'a> {
     evaluations: &'a Cell<u64>,
     /// Whether the likelihood has an exact gradient (forward sensitivities).
     exact: bool,
-    /// The last (z, NLL, ∇_z NLL) of an exact evaluation: the line search asks for the cost and
-    /// then the gradient at the same point, which one sensitivity pass gives together.
+    /// The last exact evaluation: the line search asks for the cost and then the gradient at
+    /// the same point, which one sensitivity pass gives together.
     last: &'a RefCell<Option<Evaluation>>,
+    /// Whether exact evaluations also accumulate the Fisher information (set by the solver
+    /// around the line search of a long step).
+    want_fisher: &'a Cell<bool>,
 }
 
 impl Problem<'_> {
@@ -123,27 +134,50 @@ impl Problem<'_> {
         self.fd_step * z.abs().max(1.0)
     }
 
-    /// NLL and its z-gradient in one sensitivity pass (exact models only), cached.
+    /// NLL and its z-gradient in one sensitivity pass (exact models only), cached; with the
+    /// Fisher information too while [`Problem::want_fisher`] is set.
     fn value_grad_z(&self, z: &[f64]) -> Result<(f64, Vec<f64>), ArgminError> {
-        if let Some((zc, f, g)) = self.last.borrow().as_ref() {
-            if zc.as_slice() == z {
-                return Ok((*f, g.clone()));
+        if let Some(e) = self.last.borrow().as_ref() {
+            if e.z.as_slice() == z && (e.fisher.is_some() || !self.want_fisher.get()) {
+                return Ok((e.nll, e.grad.clone()));
             }
         }
         self.evaluations.set(self.evaluations.get() + 1);
+        let k = z.len();
         let p = self.params_of(z);
-        let mut g = vec![0.0; z.len()];
+        let mut g = vec![0.0; k];
+        let mut info = self.want_fisher.get().then(|| DMatrix::zeros(k, k));
         let f = self
             .lik
             .borrow_mut()
-            .nll_grad(self.model, &p, self.prior, self.span, &mut g, None)
+            .nll_grad(self.model, &p, self.prior, self.span, &mut g, info.as_mut())
             .map_err(|e| ArgminError::msg(format!("NLL at p = {p:?}: {e}")))?;
-        // Chain rule to the unconstrained coordinates: ∂f/∂zᵢ = ∂f/∂pᵢ · dpᵢ/dzᵢ.
-        for ((gi, d), &zi) in g.iter_mut().zip(self.domains).zip(z) {
-            *gi *= d.dp_dz(zi);
+        // Chain rule to the unconstrained coordinates: ∂f/∂zᵢ = ∂f/∂pᵢ · dpᵢ/dzᵢ, and
+        // F_z = J F_p J with J = diag(dp/dz).
+        let jac: Vec<f64> = self
+            .domains
+            .iter()
+            .zip(z)
+            .map(|(d, &zi)| d.dp_dz(zi))
+            .collect();
+        for (gi, j) in g.iter_mut().zip(&jac) {
+            *gi *= j;
         }
-        *self.last.borrow_mut() = Some((z.to_vec(), f, g.clone()));
+        let fisher = info.map(|f| DMatrix::from_fn(k, k, |i, j| jac[i] * f[(i, j)] * jac[j]));
+        *self.last.borrow_mut() = Some(Evaluation {
+            z: z.to_vec(),
+            nll: f,
+            grad: g.clone(),
+            fisher,
+        });
         Ok((f, g))
+    }
+
+    /// The Fisher information in z cached with the last evaluation, if that was at z.
+    fn cached_fisher_z(&self, z: &[f64]) -> Option<DMatrix<f64>> {
+        let last = self.last.borrow();
+        let e = last.as_ref()?;
+        (e.z.as_slice() == z).then(|| e.fisher.clone()).flatten()
     }
 
     fn grad_z(&self, z: &[f64]) -> Result<Vec<f64>, ArgminError> {
@@ -280,6 +314,19 @@ type LineSearchKind = MoreThuenteLineSearch<Vec<f64>, Vec<f64>, f64>;
 /// parameter): far from the optimum the quasi-Newton step can be absurdly long.
 const MAX_STEP_Z: f64 = 2.0;
 
+/// A step longer than this in some z coordinate (10 % on a positive parameter) is a long step:
+/// its line search asks for the Fisher information, which then replaces the inverse Hessian.
+/// The curvature where such a step lands can differ wholly from where it started (a fault that
+/// doubled σ makes θ four times less identifiable), and a BFGS update along one long step
+/// learns it only over many small ones.
+const LONG_STEP_Z: f64 = 0.1;
+
+/// Curvature condition of the line search of a capped step (strong Wolfe c₂; 0.9 otherwise):
+/// a capped step is no quasi-Newton step, so the search goes on to near the minimum along it
+/// instead of taking the first point of sufficient decrease (at a fault onset that point
+/// overshoots σ̂ by a factor e, and BFGS crept back over ten iterations).
+const CAPPED_C2: f64 = 0.1;
+
 /// BFGS with curvature safeguards, on argmin's [`Solver`] trait.
 #[derive(Clone)]
 struct SafeBfgs {
@@ -357,7 +404,8 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
             d = mat_vec(&h, &g).into_iter().map(|v| -v).collect();
         }
         let longest = d.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
-        if longest > MAX_STEP_Z {
+        let capped = longest > MAX_STEP_Z;
+        if capped {
             d.iter_mut().for_each(|v| *v *= MAX_STEP_Z / longest);
         }
         let slope = dot(&g, &d);
@@ -366,16 +414,24 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
             self.at_noise_floor = true;
             return Ok((state.param(x).gradient(g).inv_hessian(h).cost(cost), None));
         }
-        self.linesearch.search_direction(d);
-        self.linesearch.initial_step_length(1.0)?;
+        let long = longest.min(MAX_STEP_Z) > LONG_STEP_Z;
+        let mut linesearch = if capped {
+            LineSearchKind::new().with_c(1e-4, CAPPED_C2)?
+        } else {
+            self.linesearch.clone()
+        };
+        linesearch.search_direction(d);
+        linesearch.initial_step_length(1.0)?;
         let ls_problem = *problem
             .problem
             .as_ref()
             .ok_or_else(|| ArgminError::msg("problem missing"))?;
-        let ls = Executor::new(ls_problem, self.linesearch.clone())
+        ls_problem.want_fisher.set(long && ls_problem.exact);
+        let ls = Executor::new(ls_problem, linesearch)
             .configure(|c| c.param(x.clone()).gradient(g.clone()).cost(cost))
             .ctrlc(false)
             .run();
+        ls_problem.want_fisher.set(false);
         let Ok(mut ls) = ls else {
             self.stalled = true;
             return Ok((state.param(x).gradient(g).inv_hessian(h).cost(cost), None));
@@ -390,7 +446,18 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
         let s: Vec<f64> = x1.iter().zip(&x).map(|(a, b)| a - b).collect();
         let y: Vec<f64> = g1.iter().zip(&g).map(|(a, b)| a - b).collect();
         let ys = dot(&y, &s);
-        if ys > 1e-12 * dot(&y, &y).sqrt() * dot(&s, &s).sqrt() {
+        let went_far = s.iter().any(|v| v.abs() > LONG_STEP_Z);
+        let fresh = went_far
+            .then(|| ls_problem.cached_fisher_z(&x1))
+            .flatten()
+            .and_then(|f| f.cholesky())
+            .map(|ch| ch.inverse());
+        if let Some(inv) = fresh {
+            // A long step: the inverse Fisher information where it landed.
+            h = (0..k)
+                .map(|i| (0..k).map(|j| inv[(i, j)]).collect())
+                .collect();
+        } else if ys > 1e-12 * dot(&y, &y).sqrt() * dot(&s, &s).sqrt() {
             // H ← (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ, ρ = 1 / yᵀs.
             let rho = 1.0 / ys;
             let hy = mat_vec(&h, &y);
@@ -445,6 +512,27 @@ fn d2p_dz2(d: &Domain, z: f64) -> f64 {
             (hi - lo) * s * (1.0 - s) * (1.0 - 2.0 * s)
         }
     }
+}
+
+/// Longest Newton step the finish takes (in z): a converged BFGS point is far closer than this.
+const NEWTON_FINISH_MAX: f64 = 1e-3;
+
+/// The Newton step from a converged BFGS point with the difference Hessian computed there for
+/// the standard errors anyway, no further filter pass: (z − H⁻¹ g, NLL − ½ gᵀ H⁻¹ g). BFGS stops
+/// where the NLL's rounding hides further decrease (≈ 1e-6 relative from the optimum in σ); the
+/// Newton step, made from the exact gradient, lands within ≈ 1e-9, so the estimate no longer
+/// depends on the path the optimiser took. `None` when H is not positive definite or the step
+/// is longer than [`NEWTON_FINISH_MAX`].
+fn newton_finish(z: &[f64], f: f64, hz: &DMatrix<f64>, gz: &[f64]) -> Option<(Vec<f64>, f64)> {
+    let step = hz
+        .clone()
+        .cholesky()?
+        .solve(&nalgebra::DVector::from_column_slice(gz));
+    if !(step.amax() <= NEWTON_FINISH_MAX) {
+        return None;
+    }
+    let z1 = z.iter().zip(step.iter()).map(|(zi, s)| zi - s).collect();
+    Some((z1, f - 0.5 * dot(gz, step.as_slice())))
 }
 
 /// Standard errors and the inverse z-Hessian from the z-Hessian `hz` and z-gradient `gz` at p̂.
@@ -507,6 +595,7 @@ pub fn fit_window(
     let lik = RefCell::new(lik);
     let evaluations = Cell::new(0);
     let last = RefCell::new(None);
+    let want_fisher = Cell::new(false);
     let problem = Problem {
         model,
         lik: &lik,
@@ -517,6 +606,7 @@ pub fn fit_window(
         evaluations: &evaluations,
         exact: WindowLikelihood::has_exact_gradient(model),
         last: &last,
+        want_fisher: &want_fisher,
     };
     let fail = |problem: &Problem, msg: String| FitResult {
         p: start.to_vec(),
@@ -604,11 +694,20 @@ pub fn fit_window(
             format!("non-finite NLL at the optimum ({reason:?})"),
         );
     }
-    let p = problem.params_of(&z_hat);
+    let (mut z_hat, mut nll) = (z_hat, nll);
     let (std, inv_h) = match (problem.hessian_z(&z_hat, nll), problem.grad_z(&z_hat)) {
-        (Ok(hz), Ok(gz)) => uncertainty(&domains, &z_hat, &hz, &gz),
+        (Ok(hz), Ok(gz)) => {
+            let out = uncertainty(&domains, &z_hat, &hz, &gz);
+            if converged {
+                if let Some((z, f)) = newton_finish(&z_hat, nll, &hz, &gz) {
+                    (z_hat, nll) = (z, f);
+                }
+            }
+            out
+        }
         _ => (vec![None; k], None),
     };
+    let p = problem.params_of(&z_hat);
     let error = (!converged).then(|| format!("BFGS stopped without converging: {reason:?}"));
     FitResult {
         p,
@@ -664,6 +763,59 @@ mod tests {
             let q = [fit.p[0] + d[0], fit.p[1] + d[1]];
             assert!(lik.nll(&model, &q, &prior, span, None).unwrap() >= fit.nll);
         }
+    }
+
+    #[test]
+    fn the_newton_finish_lands_on_the_optimum_of_a_quadratic() {
+        // f(z) = ½ (z − z*)ᵀ H (z − z*) + f*: one Newton step from anywhere gives z* and f*.
+        let hz = DMatrix::from_row_slice(2, 2, &[4.0, 1.0, 1.0, 3.0]);
+        let (z_star, f_star) = ([0.5, -2.0], 7.0);
+        let z = [0.5004, -2.0003];
+        let e = nalgebra::DVector::from_column_slice(&[z[0] - z_star[0], z[1] - z_star[1]]);
+        let g = &hz * &e;
+        let f = f_star + 0.5 * e.dot(&g);
+        let (z1, f1) = newton_finish(&z, f, &hz, g.as_slice()).unwrap();
+        assert!((z1[0] - z_star[0]).abs() < 1e-15 && (z1[1] - z_star[1]).abs() < 1e-15);
+        assert!((f1 - f_star).abs() < 1e-15, "{f1}");
+        // Not positive definite, or a step too long to be a finish: no step.
+        let indefinite = DMatrix::from_row_slice(2, 2, &[1.0, 2.0, 2.0, 1.0]);
+        assert!(newton_finish(&z, f, &indefinite, g.as_slice()).is_none());
+        assert!(newton_finish(&z, f, &hz, &[1.0, 0.0]).is_none());
+    }
+
+    #[test]
+    fn the_estimate_is_the_optimum_not_where_bfgs_stopped() {
+        // BFGS alone stops where the NLL's rounding hides further decrease, |∇_z NLL| up to
+        // ≈ 1e-4 here; after the Newton finish the exact gradient at p̂ is ≈ 1e-7.
+        let model = robot();
+        let data = case_data("a");
+        let mut lik = WindowLikelihood::new(&model);
+        let prior = WindowPrior::initial(&model);
+        let span = Span {
+            t: &data.t[..30],
+            u: &data.u[..30],
+            y: &data.y[..60],
+            nll_from: 0,
+        };
+        let fit = fit_window(
+            &model,
+            &mut lik,
+            &prior,
+            span,
+            &model.initial(),
+            None,
+            &FitOptions::default(),
+        );
+        assert!(fit.converged, "{fit:?}");
+        let mut g = [0.0; 2];
+        let f = lik
+            .nll_grad(&model, &fit.p, &prior, span, &mut g, None)
+            .unwrap();
+        // Both parameters are positive: ∂f/∂zᵢ = pᵢ ∂f/∂pᵢ.
+        let gz = (fit.p[0] * g[0]).hypot(fit.p[1] * g[1]);
+        assert!(gz < 1e-6, "|∇_z NLL| = {gz:e} at {:?}", fit.p);
+        // The reported NLL is the quadratic model's value there, equal to the NLL to 1e-9.
+        assert!((f - fit.nll).abs() < 1e-9, "{f} vs {}", fit.nll);
     }
 
     #[test]

@@ -162,8 +162,8 @@ fn a_non_positive_innovation_covariance_fails_the_fits_not_the_stream() {
 #[test]
 fn an_optimiser_running_off_to_the_edge_of_a_domain_is_refused() {
     // An encoder spike of 1e6 rad at k = 50 ruins the running filter's state for a long time;
-    // one later fit "converges" with sigma = 0 and theta = 10, the edges of their domains
-    // (z → ±∞ in the optimiser's coordinates). It is refused as diverged, and p̂ is kept.
+    // the later fits "converge" with theta = 0 or 10 or sigma = 0, the edges of their domains
+    // (z → ±∞ in the optimiser's coordinates). They are refused as diverged, and p̂ is kept.
     let (ests, est) = run(EstimatorConfig::default(), |k, _, _, y| {
         if k == 50 {
             y[0] = 1e6;
@@ -180,7 +180,7 @@ fn an_optimiser_running_off_to_the_edge_of_a_domain_is_refused() {
         })
         .map(|e| e.seq)
         .collect();
-    assert_eq!((diverged[0], diverged.len()), (61, 43));
+    assert_eq!((diverged[0], diverged.len()), (50, 101));
     let recovered = 50 + ests[50..].iter().position(converged).unwrap();
     let good = params(&ests[49]);
     for e in &ests[50..recovered] {
@@ -273,7 +273,9 @@ fn a_frozen_sensor_is_not_fitted() {
         assert_failed_fits_keep_the_estimate(&ests),
         est.failed_fits()
     );
-    assert_eq!(est.failed_fits(), 241);
+    // The 241 frozen windows (k ≥ 74), and the partly frozen ones at k = 47–50, whose fits
+    // drive θ to its domain edge: refused as diverged, the estimate kept.
+    assert_eq!(est.failed_fits(), 245);
 }
 
 #[test]
