@@ -60,6 +60,16 @@ struct Enters {
     r: bool,
 }
 
+impl Enters {
+    /// Whether the parameter moves the covariances (through Φ, Qd, C or R). When it does not
+    /// (it enters Γ, Λ or D only: an input gain) ∂P stays exactly zero over the pass, the prior
+    /// not depending on p, and the kernel skips its ∂P, ∂S and ∂K products — about half of the
+    /// per-parameter work.
+    fn cov(&self) -> bool {
+        self.phi || self.qd || self.c || self.r
+    }
+}
+
 fn nonzero(m: &DMatrix<f64>) -> bool {
     m.iter().any(|v| *v != 0.0)
 }
@@ -268,11 +278,8 @@ pub fn nll_grad_static<const FMA: bool, const N: usize, const M: usize, const R:
                 let (dphi, dgamma, dlambda, dqd) = &st.d[i];
                 let e = enters[i];
                 let mut dxi = mm!(&st.phi, &dx[i]);
-                let mut dpi = mm!(&mm!(&st.phi, &dp[i]), &phi_t);
                 if e.phi {
                     dxi += mm!(dphi, &x);
-                    let dphi_p_phit = mm!(dphi, &p_phit);
-                    dpi += dphi_p_phit + dphi_p_phit.transpose();
                 }
                 if e.gamma {
                     dxi += mm!(dgamma, &u_prev);
@@ -280,12 +287,19 @@ pub fn nll_grad_static<const FMA: bool, const N: usize, const M: usize, const R:
                 if e.lambda && hold == Hold::Foh {
                     dxi += mm!(dlambda, &du);
                 }
-                if e.qd {
-                    dpi += dqd;
-                }
-                sym(&mut dpi);
                 dx[i] = dxi;
-                dp[i] = dpi;
+                if e.cov() {
+                    let mut dpi = mm!(&mm!(&st.phi, &dp[i]), &phi_t);
+                    if e.phi {
+                        let dphi_p_phit = mm!(dphi, &p_phit);
+                        dpi += dphi_p_phit + dphi_p_phit.transpose();
+                    }
+                    if e.qd {
+                        dpi += dqd;
+                    }
+                    sym(&mut dpi);
+                    dp[i] = dpi;
+                }
             }
             x = mm!(&st.phi, &x) + mm!(&st.gamma, &u_prev);
             if hold == Hold::Foh {
@@ -324,16 +338,28 @@ pub fn nll_grad_static<const FMA: bool, const N: usize, const M: usize, const R:
         for i in 0..k {
             let e = enters[i];
             let mut dri = -mm!(&c, &dx[i]);
-            let mut rhs = mm!(&dp[i], &ct);
-            let mut dsi = mm!(&c, &rhs);
             if e.c {
                 dri -= mm!(&dc[i], &x);
-                let dc_pct = mm!(&dc[i], &pct);
-                dsi += dc_pct + dc_pct.transpose();
-                rhs += mm!(&p, &dc[i].transpose());
             }
             if e.d {
                 dri -= mm!(&dd[i], &u_next);
+            }
+            if !e.cov() {
+                // ∂S = 0, ∂K = 0, ∂P stays 0: only the innovation's sensitivity.
+                if counts {
+                    grad[i] += s_inv_r.dot(&dri);
+                    sens_r[i] = dri;
+                    sens_s[i] = SMatrix::zeros();
+                }
+                dx[i] += mm!(&gain, &dri);
+                continue;
+            }
+            let mut rhs = mm!(&dp[i], &ct);
+            let mut dsi = mm!(&c, &rhs);
+            if e.c {
+                let dc_pct = mm!(&dc[i], &pct);
+                dsi += dc_pct + dc_pct.transpose();
+                rhs += mm!(&p, &dc[i].transpose());
             }
             if e.r {
                 dsi += dr_mat[i];
