@@ -155,6 +155,41 @@ fn mm_with<const FMA: bool, const A: usize, const B: usize, const C: usize>(
     SMatrix::from_data(nalgebra::ArrayStorage(out))
 }
 
+/// S⁻¹ = L⁻ᵀ L⁻¹ from the Cholesky factor L of S (its lower triangle; the upper is not read),
+/// inlined: W = L⁻¹ by forward substitution with R reciprocals, then Wᵀ W. nalgebra's
+/// `Cholesky::inverse` solves against the identity out of line, with a division per entry; in
+/// the daemon under load it took 6 % of the cycles.
+#[inline(always)]
+fn spd_inverse<const R: usize>(l: &SMatrix<f64, R, R>) -> SMatrix<f64, R, R> {
+    let mut recip = [0.0; R];
+    for (i, r) in recip.iter_mut().enumerate() {
+        *r = 1.0 / l[(i, i)];
+    }
+    let mut w = SMatrix::<f64, R, R>::zeros();
+    for j in 0..R {
+        w[(j, j)] = recip[j];
+        for i in j + 1..R {
+            let mut acc = 0.0;
+            for k in j..i {
+                acc += l[(i, k)] * w[(k, j)];
+            }
+            w[(i, j)] = -acc * recip[i];
+        }
+    }
+    let mut out = SMatrix::<f64, R, R>::zeros();
+    for a in 0..R {
+        for b in 0..=a {
+            let mut acc = 0.0;
+            for k in a..R {
+                acc += w[(k, a)] * w[(k, b)];
+            }
+            out[(a, b)] = acc;
+            out[(b, a)] = acc;
+        }
+    }
+    out
+}
+
 /// Records sample `k`'s Φ in the trace (growing it by at most one entry).
 fn store_phi<const N: usize>(out: &mut Vec<DMatrix<f64>>, k: usize, phi: &SMatrix<f64, N, N>) {
     if out.len() <= k {
@@ -322,7 +357,7 @@ pub fn nll_grad_static<const FMA: bool, const N: usize, const M: usize, const R:
         let s_mat = mm!(&c, &pct) + rm;
         let chol = s_mat.cholesky().ok_or(FilterError::NotPositiveDefinite)?;
         // S⁻¹ once (R × R): every solve of the pass becomes a small product.
-        let s_inv = chol.inverse();
+        let s_inv = spd_inverse(chol.l_dirty());
         let s_inv_r = mm!(&s_inv, &innov);
         let term = innovation_nll(
             innov.dot(&s_inv_r),
@@ -478,4 +513,34 @@ pub fn dispatch(
         (1, 0, 1),
         (2, 0, 1)
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// S S⁻¹ = I for symmetric positive definite S of the kernel's output sizes, and the same
+    /// inverse as nalgebra's.
+    fn check<const R: usize>(s: SMatrix<f64, R, R>) {
+        let inv = spd_inverse(s.cholesky().unwrap().l_dirty());
+        let eye = s * inv;
+        assert!(
+            (eye - SMatrix::<f64, R, R>::identity()).amax() < 1e-12,
+            "S S⁻¹ = {eye}"
+        );
+        assert_eq!(inv, inv.transpose());
+        let reference = s.try_inverse().unwrap();
+        assert!((inv - reference).amax() <= 1e-12 * reference.amax());
+    }
+
+    #[test]
+    fn spd_inverse_inverts() {
+        check(SMatrix::<f64, 1, 1>::new(4e-6));
+        check(SMatrix::<f64, 2, 2>::new(2.0, 0.03, 0.03, 1e-3));
+        // The robot joint's S: encoder and tacho variances six orders apart.
+        check(SMatrix::<f64, 2, 2>::new(1.2e-6, 3e-9, 3e-9, 4.5e-3));
+        check(SMatrix::<f64, 3, 3>::new(
+            4.0, 1.0, 0.5, 1.0, 3.0, -0.2, 0.5, -0.2, 2.0,
+        ));
+    }
 }
