@@ -73,12 +73,17 @@ pub struct WindowLikelihood {
     discretizer: Discretizer,
     sys: SystemMatrices,
     scratch: Vec<f64>,
-    /// Discretisations at the current candidate p, one per distinct dt of the span.
+    /// Discretisations at the current candidate p, one per distinct dt of the span: the first
+    /// `used` entries (the storage of the others is kept for the next pass).
     steps: Vec<(i64, Discrete)>,
+    /// How many entries of `steps` (and of `dsteps`, after a gradient pass) the pass uses.
+    used: usize,
     /// ∂(A, B, G, C, D, R)/∂pᵢ at the current candidate p.
     dsys: Vec<SystemMatrices>,
     /// ∂(Φ, Γ, Qd)/∂pᵢ per distinct dt, parallel to `steps`.
     dsteps: Vec<Vec<Discrete>>,
+    /// No derivatives, parallel to `steps`: what a value-only pass hands the kernel.
+    no_dsteps: Vec<Vec<Discrete>>,
     /// Sensitivities ∂x/∂pᵢ and ∂P/∂pᵢ of the filter's state.
     dx: Vec<DVector<f64>>,
     dp: Vec<DMatrix<f64>>,
@@ -96,8 +101,10 @@ impl WindowLikelihood {
             sys: model.matrices(&model.initial()),
             scratch: Vec::new(),
             steps: Vec::new(),
+            used: 0,
             dsys: vec![],
             dsteps: vec![],
+            no_dsteps: vec![],
             dx: vec![],
             dp: vec![],
             hold: Hold::Zoh,
@@ -154,8 +161,7 @@ impl WindowLikelihood {
         for i in 0..k {
             model.derivatives_into(p, i, &mut self.scratch, &mut self.dsys[i]);
         }
-        self.steps.clear();
-        self.dsteps.clear();
+        self.used = 0;
         if !self.heap_only {
             // Discretise every distinct interval of the span once, then run the stack kernel.
             if let Some((t, _)) = &prior.predict_from {
@@ -169,8 +175,8 @@ impl WindowLikelihood {
             let pass = crate::kernel::Pass {
                 sys: &self.sys,
                 dsys: &self.dsys,
-                steps: &self.steps,
-                dsteps: &self.dsteps,
+                steps: &self.steps[..self.used],
+                dsteps: &self.dsteps[..self.used],
                 prior,
                 span,
                 hold: self.hold,
@@ -299,20 +305,43 @@ impl WindowLikelihood {
 
     /// Index into `steps`/`dsteps` of the discretisation and its derivatives for `key`.
     fn discrete_with_derivatives(&mut self, key: i64, k: usize) -> usize {
-        if let Some(i) = self.steps.iter().position(|(kk, _)| *kk == key) {
+        if let Some(i) = self.find(key) {
             return i;
         }
+        let i = self.next_slot(key);
         let (n, m) = (self.sys.a.nrows(), self.sys.b.ncols());
-        let mut d = Discrete::zeros(n, m);
-        self.discretizer.discretize_into(&self.sys, key, &mut d);
-        let mut dd = vec![Discrete::zeros(n, m); k];
-        for (i, out) in dd.iter_mut().enumerate() {
-            self.discretizer
-                .derivative_into(&self.sys, &self.dsys[i], key, out);
+        if self.dsteps.len() <= i {
+            self.dsteps.resize(i + 1, Vec::new());
         }
-        self.steps.push((key, d));
-        self.dsteps.push(dd);
-        self.steps.len() - 1
+        let dd = &mut self.dsteps[i];
+        if dd.len() != k {
+            dd.resize(k, Discrete::zeros(n, m));
+        }
+        for (j, out) in dd.iter_mut().enumerate() {
+            self.discretizer
+                .derivative_into(&self.sys, &self.dsys[j], key, out);
+        }
+        i
+    }
+
+    /// Index among the used entries of `steps` of the interval `key`.
+    fn find(&self, key: i64) -> Option<usize> {
+        self.steps[..self.used].iter().position(|(k, _)| *k == key)
+    }
+
+    /// Discretises the interval `key` at the current p into the next entry of `steps`, reusing
+    /// its storage; returns its index.
+    fn next_slot(&mut self, key: i64) -> usize {
+        let i = self.used;
+        if self.steps.len() == i {
+            let (n, m) = (self.sys.a.nrows(), self.sys.b.ncols());
+            self.steps.push((key, Discrete::zeros(n, m)));
+        }
+        let (k, d) = &mut self.steps[i];
+        *k = key;
+        self.discretizer.discretize_into(&self.sys, key, d);
+        self.used += 1;
+        i
     }
 
     /// The model's matrices at the last evaluated p.
@@ -321,13 +350,11 @@ impl WindowLikelihood {
     }
 
     fn discrete(&mut self, key: i64) -> &Discrete {
-        if let Some(i) = self.steps.iter().position(|(k, _)| *k == key) {
-            return &self.steps[i].1;
-        }
-        let mut d = Discrete::zeros(self.sys.a.nrows(), self.sys.b.ncols());
-        self.discretizer.discretize_into(&self.sys, key, &mut d);
-        self.steps.push((key, d));
-        &self.steps.last().expect("just pushed").1
+        let i = match self.find(key) {
+            Some(i) => i,
+            None => self.next_slot(key),
+        };
+        &self.steps[i].1
     }
 
     /// The window NLL at parameter point `p`; fills `trace` when given.
@@ -343,7 +370,7 @@ impl WindowLikelihood {
         mut trace: Option<&mut Trace>,
     ) -> Result<f64, FilterError> {
         model.matrices_into(p, &mut self.scratch, &mut self.sys);
-        self.steps.clear();
+        self.used = 0;
         let m = model.m();
         let r = model.r();
         if !self.heap_only {
@@ -356,12 +383,14 @@ impl WindowLikelihood {
             for w in span.t.windows(2) {
                 self.discrete(dt_key(w[1] - w[0]));
             }
-            let none: Vec<Vec<Discrete>> = vec![vec![]; self.steps.len()];
+            if self.no_dsteps.len() < self.used {
+                self.no_dsteps.resize(self.used, Vec::new());
+            }
             let pass = crate::kernel::Pass {
                 sys: &self.sys,
                 dsys: &[],
-                steps: &self.steps,
-                dsteps: &none,
+                steps: &self.steps[..self.used],
+                dsteps: &self.no_dsteps[..self.used],
                 prior,
                 span,
                 hold: self.hold,
