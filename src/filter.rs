@@ -53,9 +53,22 @@ pub struct UpdateTerm {
 }
 
 /// One sample's NLL term ½ rᵀS⁻¹r + ½ ln det S + (r/2) ln 2π, from rᵀS⁻¹r and the diagonal of
-/// the Cholesky factor L of S (ln det S = 2 Σ ln Lᵢᵢ); shared by every filter pass.
+/// the Cholesky factor L of S (ln det S = 2 ln Π Lᵢᵢ); shared by every filter pass. One
+/// logarithm of the product (the fit's passes take one per sample), the sum of the logarithms
+/// where the product would leave the normal range.
 pub fn innovation_nll(mahalanobis: f64, l_diagonal: impl Iterator<Item = f64>, r: usize) -> f64 {
-    let half_ln_det: f64 = l_diagonal.map(f64::ln).sum();
+    let mut product = 1.0;
+    let mut half_ln_det = 0.0;
+    for l in l_diagonal {
+        let next = product * l;
+        if next.is_normal() {
+            product = next;
+        } else {
+            half_ln_det += product.ln();
+            product = l;
+        }
+    }
+    half_ln_det += product.ln();
     0.5 * mahalanobis + half_ln_det + 0.5 * r as f64 * LN_2PI
 }
 
@@ -151,6 +164,31 @@ pub fn symmetrise(p: &mut DMatrix<f64>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn innovation_nll_takes_ln_det_from_the_cholesky_diagonal() {
+        // ½ m + Σ ln Lᵢᵢ + (r/2) ln 2π, also where the product of the diagonal under- or
+        // overflows.
+        for diag in [
+            vec![2.0, 3.0],
+            vec![1e-200, 1e-200, 3.0],
+            vec![1e200, 1e200, 1e-300],
+            vec![5e-324, 0.5],
+        ] {
+            let sum: f64 = diag.iter().map(|l: &f64| l.ln()).sum();
+            let want = 0.5 * 1.5 + sum + 0.5 * diag.len() as f64 * LN_2PI;
+            let got = innovation_nll(1.5, diag.iter().copied(), diag.len());
+            assert!(
+                (got - want).abs() <= 1e-14 * want.abs(),
+                "{diag:?}: {got} vs {want}"
+            );
+        }
+        assert!(innovation_nll(1.0, [1.0, -1.0].into_iter(), 2).is_nan());
+        assert_eq!(
+            innovation_nll(1.0, [1.0, 0.0].into_iter(), 2),
+            f64::NEG_INFINITY
+        );
+    }
 
     fn scalar_sys(r: f64) -> SystemMatrices {
         SystemMatrices {
