@@ -960,7 +960,9 @@ mod tests {
 
     #[test]
     fn stack_kernel_leaves_the_estimates_unchanged() {
-        // The optimised path (stack kernel) against the heap path, whole sliding runs.
+        // The optimised path (stack kernel, fused multiply-adds) against the heap path, whole
+        // sliding runs. Both land on the optimum (the Newton finish), so they agree far inside
+        // the 1e-6 the issue asks.
         for (case, n) in [("a", 30), ("b", 10)] {
             let data = case_data(case);
             let model = Arc::new(robot());
@@ -979,7 +981,7 @@ mod tests {
                 }
             }
             assert!(
-                worst <= 1e-6,
+                worst <= 1e-9,
                 "case {case}: worst relative difference {worst:e}"
             );
         }
