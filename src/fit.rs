@@ -201,31 +201,12 @@ impl Problem<'_> {
     /// The window's Fisher information in z, J F J with J = dp/dz (exact models only): an
     /// approximation of the Hessian from one sensitivity pass, to start BFGS on a cold window.
     fn fisher_z(&self, z: &[f64]) -> Result<DMatrix<f64>, ArgminError> {
-        let k = z.len();
-        self.evaluations.set(self.evaluations.get() + 1);
-        let p = self.params_of(z);
-        let mut g = vec![0.0; k];
-        let mut info = DMatrix::zeros(k, k);
-        self.lik
-            .borrow_mut()
-            .nll_grad(
-                self.model,
-                &p,
-                self.prior,
-                self.span,
-                &mut g,
-                Some(&mut info),
-            )
-            .map_err(|e| ArgminError::msg(format!("NLL at p = {p:?}: {e}")))?;
-        let jac: Vec<f64> = self
-            .domains
-            .iter()
-            .zip(z)
-            .map(|(d, &z)| d.dp_dz(z))
-            .collect();
-        Ok(DMatrix::from_fn(k, k, |i, j| {
-            jac[i] * info[(i, j)] * jac[j]
-        }))
+        let asked = self.want_fisher.replace(true);
+        let pass = self.value_grad_z(z);
+        self.want_fisher.set(asked);
+        pass?;
+        self.cached_fisher_z(z)
+            .ok_or_else(|| ArgminError::msg("the Fisher information was not computed"))
     }
 
     /// Hessian in z by differences (f0 = NLL at z): of the exact gradient where there is one,
@@ -727,8 +708,11 @@ mod tests {
     use super::*;
     use crate::testdata::{case_data, robot};
 
-    #[test]
-    fn fits_the_first_window_of_case_a_near_the_peer() {
+    /// Fits the first window of case a (N = 30) cold, from the model's prior and initial
+    /// guess, and hands the fit with what made it to `check`.
+    fn with_first_window_fit(
+        check: impl FnOnce(&Model, &mut WindowLikelihood, &WindowPrior, Span<'_>, FitResult),
+    ) {
         let model = robot();
         let data = case_data("a");
         let mut lik = WindowLikelihood::new(&model);
@@ -749,20 +733,27 @@ mod tests {
             &FitOptions::default(),
         );
         assert!(fit.converged, "{fit:?}");
-        // The peer's row M = 29 (results/case_a_seed1.csv).
-        let peer = [1.0119944030106494, 0.994_540_491_735_308_2];
-        assert!((fit.p[0] / peer[0] - 1.0).abs() < 1e-5, "{:?}", fit.p);
-        assert!((fit.p[1] / peer[1] - 1.0).abs() < 1e-4, "{:?}", fit.p);
-        let std = fit.std.iter().map(|s| s.unwrap()).collect::<Vec<_>>();
-        assert!(
-            std[0] > 0.0 && std[0] < 0.1 && std[1] > 0.0 && std[1] < 2.0,
-            "{std:?}"
-        );
-        // The optimum: the NLL is no lower at nearby points.
-        for d in [[1e-3, 0.0], [-1e-3, 0.0], [0.0, 1e-2], [0.0, -1e-2]] {
-            let q = [fit.p[0] + d[0], fit.p[1] + d[1]];
-            assert!(lik.nll(&model, &q, &prior, span, None).unwrap() >= fit.nll);
-        }
+        check(&model, &mut lik, &prior, span, fit);
+    }
+
+    #[test]
+    fn fits_the_first_window_of_case_a_near_the_peer() {
+        with_first_window_fit(|model, lik, prior, span, fit| {
+            // The peer's row M = 29 (results/case_a_seed1.csv).
+            let peer = [1.0119944030106494, 0.994_540_491_735_308_2];
+            assert!((fit.p[0] / peer[0] - 1.0).abs() < 1e-5, "{:?}", fit.p);
+            assert!((fit.p[1] / peer[1] - 1.0).abs() < 1e-4, "{:?}", fit.p);
+            let std = fit.std.iter().map(|s| s.unwrap()).collect::<Vec<_>>();
+            assert!(
+                std[0] > 0.0 && std[0] < 0.1 && std[1] > 0.0 && std[1] < 2.0,
+                "{std:?}"
+            );
+            // The optimum: the NLL is no lower at nearby points.
+            for d in [[1e-3, 0.0], [-1e-3, 0.0], [0.0, 1e-2], [0.0, -1e-2]] {
+                let q = [fit.p[0] + d[0], fit.p[1] + d[1]];
+                assert!(lik.nll(model, &q, prior, span, None).unwrap() >= fit.nll);
+            }
+        });
     }
 
     #[test]
@@ -787,35 +778,17 @@ mod tests {
     fn the_estimate_is_the_optimum_not_where_bfgs_stopped() {
         // BFGS alone stops where the NLL's rounding hides further decrease, |∇_z NLL| up to
         // ≈ 1e-4 here; after the Newton finish the exact gradient at p̂ is ≈ 1e-7.
-        let model = robot();
-        let data = case_data("a");
-        let mut lik = WindowLikelihood::new(&model);
-        let prior = WindowPrior::initial(&model);
-        let span = Span {
-            t: &data.t[..30],
-            u: &data.u[..30],
-            y: &data.y[..60],
-            nll_from: 0,
-        };
-        let fit = fit_window(
-            &model,
-            &mut lik,
-            &prior,
-            span,
-            &model.initial(),
-            None,
-            &FitOptions::default(),
-        );
-        assert!(fit.converged, "{fit:?}");
-        let mut g = [0.0; 2];
-        let f = lik
-            .nll_grad(&model, &fit.p, &prior, span, &mut g, None)
-            .unwrap();
-        // Both parameters are positive: ∂f/∂zᵢ = pᵢ ∂f/∂pᵢ.
-        let gz = (fit.p[0] * g[0]).hypot(fit.p[1] * g[1]);
-        assert!(gz < 1e-6, "|∇_z NLL| = {gz:e} at {:?}", fit.p);
-        // The reported NLL is the quadratic model's value there, equal to the NLL to 1e-9.
-        assert!((f - fit.nll).abs() < 1e-9, "{f} vs {}", fit.nll);
+        with_first_window_fit(|model, lik, prior, span, fit| {
+            let mut g = [0.0; 2];
+            let f = lik
+                .nll_grad(model, &fit.p, prior, span, &mut g, None)
+                .unwrap();
+            // Both parameters are positive: ∂f/∂zᵢ = pᵢ ∂f/∂pᵢ.
+            let gz = (fit.p[0] * g[0]).hypot(fit.p[1] * g[1]);
+            assert!(gz < 1e-6, "|∇_z NLL| = {gz:e} at {:?}", fit.p);
+            // The reported NLL is the quadratic model's value there, equal to the NLL to 1e-9.
+            assert!((f - fit.nll).abs() < 1e-9, "{f} vs {}", fit.nll);
+        });
     }
 
     #[test]
