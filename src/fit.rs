@@ -431,13 +431,10 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
         let fresh = went_far
             .then(|| ls_problem.cached_fisher_z(&x1))
             .flatten()
-            .and_then(|f| f.cholesky())
-            .map(|ch| ch.inverse());
+            .and_then(|f| spd_inverse_rows(&f));
         if let Some(inv) = fresh {
             // A long step: the inverse Fisher information where it landed.
-            h = (0..k)
-                .map(|i| (0..k).map(|j| inv[(i, j)]).collect())
-                .collect();
+            h = inv;
         } else if ys > 1e-12 * dot(&y, &y).sqrt() * dot(&s, &s).sqrt() {
             // H ← (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ, ρ = 1 / yᵀs.
             let rho = 1.0 / ys;
@@ -545,13 +542,18 @@ fn uncertainty(
         }
         None => vec![None; k],
     };
-    let inv_hz = hz.clone().cholesky().map(|ch| {
-        let inv = ch.inverse();
-        (0..k)
-            .map(|i| (0..k).map(|j| inv[(i, j)]).collect())
-            .collect()
-    });
-    (std, inv_hz)
+    (std, spd_inverse_rows(hz))
+}
+
+/// The inverse of a symmetric positive definite matrix as rows (the solver's inverse-Hessian
+/// form), `None` when it is not positive definite.
+fn spd_inverse_rows(m: &DMatrix<f64>) -> Option<Vec<Vec<f64>>> {
+    let inv = m.clone().cholesky()?.inverse();
+    Some(
+        inv.row_iter()
+            .map(|r| r.iter().copied().collect())
+            .collect(),
+    )
 }
 
 /// Fits the window: BFGS from `start` (natural coordinates), warm-started with `inv_hessian_z`
@@ -624,15 +626,7 @@ pub fn fit_window(
                 Ok(h) => h,
                 Err(e) => return fail(&problem, e.to_string()),
             };
-            match hz.cholesky() {
-                Some(ch) => {
-                    let inv = ch.inverse();
-                    (0..k)
-                        .map(|i| (0..k).map(|j| inv[(i, j)]).collect())
-                        .collect()
-                }
-                None => scaled_identity(k, 1e-3),
-            }
+            spd_inverse_rows(&hz).unwrap_or_else(|| scaled_identity(k, 1e-3))
         }
     };
 
