@@ -154,16 +154,11 @@ impl Problem<'_> {
             .map_err(|e| ArgminError::msg(format!("NLL at p = {p:?}: {e}")))?;
         // Chain rule to the unconstrained coordinates: ∂f/∂zᵢ = ∂f/∂pᵢ · dpᵢ/dzᵢ, and
         // F_z = J F_p J with J = diag(dp/dz).
-        let jac: Vec<f64> = self
-            .domains
-            .iter()
-            .zip(z)
-            .map(|(d, &zi)| d.dp_dz(zi))
-            .collect();
-        for (gi, j) in g.iter_mut().zip(&jac) {
-            *gi *= j;
+        let jac = |i: usize| self.domains[i].dp_dz(z[i]);
+        for (i, gi) in g.iter_mut().enumerate() {
+            *gi *= jac(i);
         }
-        let fisher = info.map(|f| DMatrix::from_fn(k, k, |i, j| jac[i] * f[(i, j)] * jac[j]));
+        let fisher = info.map(|f| DMatrix::from_fn(k, k, |i, j| jac(i) * f[(i, j)] * jac(j)));
         *self.last.borrow_mut() = Some(Evaluation {
             z: z.to_vec(),
             nll: f,
