@@ -665,8 +665,11 @@ pub fn fit_window(
         );
     }
     let (mut z_hat, mut nll) = (z_hat, nll);
-    let (std, inv_h) = match (problem.hessian_z(&z_hat, nll), problem.grad_z(&z_hat)) {
-        (Ok(hz), Ok(gz)) => {
+    // The gradient first: at ẑ it is the optimiser's last evaluation, still cached (after the
+    // Hessian's perturbed passes it would cost a pass of its own).
+    let gz = problem.grad_z(&z_hat);
+    let (std, inv_h) = match (gz, problem.hessian_z(&z_hat, nll)) {
+        (Ok(gz), Ok(hz)) => {
             let out = uncertainty(&domains, &z_hat, &hz, &gz);
             if converged {
                 if let Some((z, f)) = newton_finish(&z_hat, nll, &hz, &gz) {
