@@ -87,9 +87,11 @@ where
             ps = covariances.then_some(fp);
             continue;
         };
-        let l = chol.solve(&(mat(&trace.phi[k + 1]) * &fp)).transpose();
-        let x = &fx + &l * (&xs - vec(&pred.x));
+        let phi = mat(&trace.phi[k + 1]);
+        // The mean as Pₖ Φᵀ ((P⁻)⁻¹ (x̂ₖ₊₁|M − x̂⁻ₖ₊₁)): one solve for a vector, not for Φ Pₖ.
+        let x = &fx + &fp * (phi.transpose() * chol.solve(&(&xs - vec(&pred.x))));
         let p = ps.as_ref().map(|ps| {
+            let l = chol.solve(&(&phi * &fp)).transpose();
             let mut p = &fp + &l * (ps - mat(&pred.p)) * l.transpose();
             let nn = p.nrows();
             for a in 0..nn {
