@@ -14,6 +14,12 @@ use kfml::demo::DemoArgs;
 use kfml::estimator::{Estimator, EstimatorConfig};
 use kfml::io::{load_data, load_model, load_scenario};
 
+/// mimalloc instead of the system allocator: a fit allocates ≈ 200 small blocks (the
+/// optimiser's state, the estimate's maps and JSON) on whichever worker thread runs it, and
+/// glibc's malloc/free took ≈ 10 % of the daemon's cycles at 1000 streams.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "kfml",
