@@ -586,8 +586,9 @@ impl Estimator {
         w.y.clear();
         for s in self.buffer.range(start..) {
             w.t.push(s.t);
-            w.u.extend_from_slice(&s.u);
-            w.y.extend_from_slice(&s.y);
+            // Element by element: a memcpy call per one- or two-value slice cost more.
+            w.u.extend(s.u.iter().copied());
+            w.y.extend(s.y.iter().copied());
         }
         w.nll_from = span_len - n_win.min(span_len);
         // The span starts at the segment's first sample when nothing was dropped before it:

@@ -98,7 +98,9 @@ fn store<const A: usize, const B: usize>(dst: &mut DMatrix<f64>, src: &SMatrix<f
     if dst.shape() != (A, B) {
         *dst = DMatrix::zeros(A, B);
     }
-    dst.copy_from(src);
+    // Both column-major and contiguous: one slice copy (nalgebra's `copy_from` goes element by
+    // element through strides, 5 % of the daemon's cycles in the window pass's trace).
+    dst.as_mut_slice().copy_from_slice(src.as_slice());
 }
 
 /// Writes sample `k`'s estimate into `out[k]`, growing `out` by at most one entry.
@@ -118,7 +120,7 @@ fn store_gaussian<const N: usize>(
     if g.x.len() != N {
         g.x = nalgebra::DVector::zeros(N);
     }
-    g.x.copy_from(x);
+    g.x.as_mut_slice().copy_from_slice(x.as_slice());
     store(&mut g.p, p);
 }
 
