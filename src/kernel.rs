@@ -408,12 +408,14 @@ pub fn nll_grad_static<const FMA: bool, const N: usize, const M: usize, const R:
                 sens_r[i] = dri;
                 sens_s[i] = dsi;
             }
-            rhs -= mm!(&gain, &dsi);
+            let k_ds = mm!(&gain, &dsi);
+            rhs -= k_ds;
             let dk = mm!(&rhs, &s_inv);
             dx[i] += mm!(&dk, &innov) + mm!(&gain, &dri);
-            // ∂K S Kᵀ = rhs S⁻¹ S Kᵀ = rhs Kᵀ.
-            let dk_s_kt = mm!(&rhs, &gain_t);
-            let mut dpi = dp[i] - dk_s_kt - dk_s_kt.transpose() - mm!(&mm!(&gain, &dsi), &gain_t);
+            // ∂P⁺ = ∂P − ∂K S Kᵀ − K S ∂Kᵀ − K ∂S Kᵀ with ∂K S = rhs: with V = rhs + ½ K ∂S
+            // (K ∂S Kᵀ is symmetric) it is ∂P − V Kᵀ − (V Kᵀ)ᵀ, one N × R × N product.
+            let v_kt = mm!(&(rhs + k_ds * 0.5), &gain_t);
+            let mut dpi = dp[i] - v_kt - v_kt.transpose();
             sym(&mut dpi);
             dp[i] = dpi;
         }
@@ -436,10 +438,13 @@ pub fn nll_grad_static<const FMA: bool, const N: usize, const M: usize, const R:
                 }
             }
         }
-        // Joseph-form update, as in `filter::update`.
+        // Joseph-form update, P⁺ = (I − KC) P (I − KC)ᵀ + K R Kᵀ, as in `filter::update` but
+        // factored: with A P = P − K (P Cᵀ)ᵀ it is A P + (K R − A P Cᵀ) Kᵀ — the same
+        // expression for any K (nothing assumes K optimal), in N × R × N products instead of
+        // N × N × N ones.
         x += mm!(&gain, &innov);
-        let ikc = SMatrix::<f64, N, N>::identity() - mm!(&gain, &c);
-        p = mm!(&mm!(&ikc, &p), &ikc.transpose()) + mm!(&mm!(&gain, &rm), &gain_t);
+        let ap = p - mm!(&gain, &pct.transpose());
+        p = ap + mm!(&(mm!(&gain, &rm) - mm!(&ap, &ct)), &gain_t);
         sym(&mut p);
         if let Some(tr) = trace.as_deref_mut() {
             store_gaussian(&mut tr.filtered, step, &x, &p);
