@@ -65,6 +65,7 @@ impl Sink for ZenohSink {
             session: self.session.clone(),
             estimate: self.key(stream, "estimate")?,
             fault: self.key(stream, "fault")?,
+            estimate_len: 0,
         }))
     }
 }
@@ -73,10 +74,13 @@ struct ZenohStreamSink {
     session: zenoh::Session,
     estimate: KeyExpr<'static>,
     fault: KeyExpr<'static>,
+    /// Length of the last estimate's JSON: the next one is written into a buffer of about that
+    /// size at once (≈ 3.5 kB with the smoothed window; grown by doubling it was copied 6 times).
+    estimate_len: usize,
 }
 
 impl ZenohStreamSink {
-    fn put(&self, key: &KeyExpr<'static>, json: String) -> Result<()> {
+    fn put(&self, key: &KeyExpr<'static>, json: Vec<u8>) -> Result<()> {
         self.session
             .put(key, json)
             .encoding(Encoding::APPLICATION_JSON)
@@ -90,12 +94,14 @@ impl ZenohStreamSink {
 impl StreamSink for ZenohStreamSink {
     fn estimate(&mut self, estimate: &Estimate) -> Result<()> {
         // The same serialisation as `kfml fit` prints.
-        let json = serde_json::to_string(estimate)?;
+        let mut json = Vec::with_capacity(self.estimate_len + self.estimate_len / 8 + 64);
+        serde_json::to_writer(&mut json, estimate)?;
+        self.estimate_len = json.len();
         self.put(&self.estimate, json)
     }
 
     fn fault(&mut self, event: &FaultEvent) -> Result<()> {
-        let json = serde_json::to_string(event)?;
+        let json = serde_json::to_vec(event)?;
         self.put(&self.fault, json)
     }
 }
