@@ -14,6 +14,10 @@
 //! PORT`) that answers each measurement with an estimate-shaped message at once: what the two
 //! Zenoh hops alone cost on this machine, the floor under `latency`'s added latency.
 //!
+//! With `--cpu-latency-us US` (any of them), the daemon runs with `--cpu-latency-us US` and the
+//! echo peer holds the same request (Linux PM QoS, root needed): CPU wake-ups from idle within
+//! US µs, the deployment setting for low latency at low rates (see `kfml::service::wakeup`).
+//!
 //! `capacity`: `sim-publisher --streams K --speed 1 [--stagger]` (case a, K streams at 10 Hz
 //! each, in phase or spread over the sample period) against a
 //! fresh daemon, for each K of the list until one fails: lost or skipped estimates (from the
@@ -44,8 +48,18 @@ fn kfml_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_kfml"))
 }
 
+/// `--cpu-latency-us`: the CPU wake-up latency request of the daemon and the echo peer.
+static CPU_LATENCY_US: std::sync::OnceLock<Option<u32>> = std::sync::OnceLock::new();
+
+fn cpu_latency_us() -> Option<u32> {
+    CPU_LATENCY_US.get().copied().flatten()
+}
+
 /// Starts `kfml serve` with the shipped config on its own port.
 fn spawn_daemon(port: u16, max_streams: usize) -> Child {
+    let latency: Vec<String> = cpu_latency_us()
+        .map(|us| vec!["--cpu-latency-us".into(), us.to_string()])
+        .unwrap_or_default();
     Command::new(kfml_bin())
         .args(["serve", "-c"])
         .arg(repo("config/kfml.json"))
@@ -55,6 +69,7 @@ fn spawn_daemon(port: u16, max_streams: usize) -> Child {
             "--no-multicast-scouting",
         ])
         .args(["--max-streams", &max_streams.to_string()])
+        .args(&latency)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
@@ -155,6 +170,10 @@ async fn wait_connected(session: &zenoh::Session) {
 
 /// The `floor` peer: answers every `kfml/lat/measurement` on `kfml/lat/estimate` at once.
 async fn echo(port: u16) {
+    let _held = cpu_latency_us().map(|us| {
+        kfml::service::wakeup::hold(Path::new(kfml::service::wakeup::CPU_DMA_LATENCY), us)
+            .expect("the echo peer's CPU wake-up latency request")
+    });
     let cfg = ZenohArgs::loopback(Some(port), None).to_config().unwrap();
     let session = zenoh::open(cfg).await.expect("open zenoh session");
     let publisher = session
@@ -184,6 +203,11 @@ async fn echo(port: u16) {
 fn spawn_echo(port: u16) -> Child {
     Command::new(std::env::current_exe().unwrap())
         .args(["echo", &port.to_string()])
+        .args(
+            cpu_latency_us()
+                .map(|us| vec!["--cpu-latency-us".to_string(), us.to_string()])
+                .unwrap_or_default(),
+        )
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
         .spawn()
@@ -541,11 +565,14 @@ fn main() {
         })
         .unwrap_or_else(|| vec![100, 200, 400, 600, 800, 1000, 1200, 1500, 2000]);
     let stagger = args.iter().any(|a| a == "--stagger");
+    CPU_LATENCY_US
+        .set(flag("--cpu-latency-us").map(|s| s.parse().expect("--cpu-latency-us US")))
+        .expect("set once");
     // The benchmark's name: the first argument that is neither a flag nor a flag's value.
     let mut what = None;
     let mut i = 0;
     while i < args.len() {
-        if args[i] == "--seconds" || args[i] == "--streams" {
+        if ["--seconds", "--streams", "--cpu-latency-us"].contains(&args[i].as_str()) {
             i += 2;
             continue;
         }
@@ -564,7 +591,11 @@ fn main() {
             Some("latency") => latency(seconds.unwrap_or(31.4), false).await,
             Some("floor") => latency(seconds.unwrap_or(31.4), true).await,
             Some("echo") => {
-                let port = args.iter().find_map(|a| a.parse().ok()).expect("echo PORT");
+                let port = args
+                    .iter()
+                    .skip_while(|a| *a != "echo")
+                    .find_map(|a| a.parse().ok())
+                    .expect("echo PORT");
                 echo(port).await
             }
             Some("capacity") => capacity(&ks, seconds.unwrap_or(15.0), stagger).await,

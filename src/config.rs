@@ -32,6 +32,10 @@
 //!   (default `reject`);
 //! - `time_reset_s` — the backward jump of `t`, seconds, beyond which `on_time_reset` applies;
 //!   smaller steps back are always time-order errors (default 1.0);
+//! - `cpu_latency_us` — hold a Linux PM QoS request that keeps the CPUs' wake-up from idle
+//!   within this many µs while the daemon runs (`/dev/cpu_dma_latency`, root needed; see
+//!   [`crate::service::wakeup`]): at low sample rates it halves the added latency on a VM, at
+//!   the price of idle CPUs polling (default null: no request);
 //! - `zenoh_config` — a Zenoh config file (JSON5) used when `--zenoh-config` is not given;
 //! - `estimator` — the estimator settings (unset keys keep [`EstimatorConfig::default`]):
 //!   - `window` (default 30), `prior` (`running` | `refilter`, default `refilter`),
@@ -216,6 +220,8 @@ pub struct ConfigFile {
     pub on_time_reset: Option<OnTimeReset>,
     /// Backward jump of `t` (s) beyond which `on_time_reset` applies.
     pub time_reset_s: Option<f64>,
+    /// CPU wake-up latency request, µs (none by default).
+    pub cpu_latency_us: Option<u32>,
     /// Zenoh config file, relative to the config file's directory.
     pub zenoh_config: Option<PathBuf>,
     /// Estimator settings.
@@ -282,6 +288,10 @@ pub struct ServeArgs {
     /// Backward jump of t (seconds) beyond which --on-time-reset applies.
     #[arg(long)]
     pub time_reset_s: Option<f64>,
+    /// Keep the CPUs' wake-up from idle within this many µs while serving (Linux PM QoS,
+    /// /dev/cpu_dma_latency, root needed): lower latency at low rates, idle CPUs poll.
+    #[arg(long, value_name = "US")]
+    pub cpu_latency_us: Option<u32>,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub estimator: EstimatorArgs,
@@ -341,6 +351,8 @@ pub struct ServeConfig {
     pub on_time_reset: OnTimeReset,
     /// Backward jump of `t` (s) beyond which `on_time_reset` applies.
     pub time_reset_s: f64,
+    /// CPU wake-up latency request held while serving, µs (None: no request).
+    pub cpu_latency_us: Option<u32>,
     /// The Zenoh session's config.
     pub zenoh: zenoh::Config,
 }
@@ -368,6 +380,7 @@ impl ServeConfig {
             idle_timeout: Some(Duration::from_millis(DEFAULT_IDLE_TIMEOUT_MS)),
             on_time_reset: OnTimeReset::default(),
             time_reset_s: DEFAULT_TIME_RESET_S,
+            cpu_latency_us: None,
             zenoh,
         }
     }
@@ -437,6 +450,9 @@ impl ServeConfig {
         }
         if let Some(v) = args.time_reset_s.or(file.time_reset_s) {
             c.time_reset_s = v;
+        }
+        if let Some(v) = args.cpu_latency_us.or(file.cpu_latency_us) {
+            c.cpu_latency_us = Some(v);
         }
         let e = &args.estimator;
         c.validate(|field| {
@@ -674,6 +690,19 @@ mod tests {
         let e = ServeConfig::from_args(&args(&["-c", &cfg, "--max-gap=-1"])).unwrap_err();
         let msg = format!("{e:#}");
         assert!(msg.contains("--max-gap") && msg.contains("≥ 0"), "{msg}");
+    }
+
+    #[test]
+    fn cpu_latency_from_the_file_and_the_flag() {
+        let cfg = repo("config/kfml.json");
+        let c = ServeConfig::from_args(&args(&["-c", &cfg])).unwrap();
+        assert_eq!(c.cpu_latency_us, None);
+        let c = ServeConfig::from_args(&args(&["-c", &cfg, "--cpu-latency-us", "0"])).unwrap();
+        assert_eq!(c.cpu_latency_us, Some(0));
+        let file = ConfigFile::from_json(r#"{"cpu_latency_us": 20}"#, "kfml.json").unwrap();
+        assert_eq!(file.cpu_latency_us, Some(20));
+        let e = ConfigFile::from_json(r#"{"cpu_latency_us": -1}"#, "x/kfml.json").unwrap_err();
+        assert!(format!("{e:#}").contains("x/kfml.json"), "{e:#}");
     }
 
     #[test]

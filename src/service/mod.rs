@@ -36,6 +36,7 @@ pub mod pairing;
 mod pool;
 pub mod sink;
 pub mod stream;
+pub mod wakeup;
 
 use std::cmp::Reverse;
 use std::collections::hash_map::RandomState;
@@ -176,6 +177,8 @@ pub struct Daemon {
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     queryable: Queryable,
     daemon_queryable: Queryable,
+    /// The CPU wake-up latency request, held until the run ends (`cpu_latency_us`).
+    wakeup: Option<wakeup::WakeupLatency>,
 }
 
 /// A queryable with the default FIFO handler.
@@ -254,6 +257,18 @@ impl Daemon {
         }
         let daemon_queryable = queryables.pop().expect("two queryables");
         let queryable = queryables.pop().expect("two queryables");
+        let wakeup = config.cpu_latency_us.and_then(|us| {
+            match wakeup::hold(std::path::Path::new(wakeup::CPU_DMA_LATENCY), us) {
+                Ok(held) => {
+                    info!(us, "holding a CPU wake-up latency request");
+                    Some(held)
+                }
+                Err(e) => {
+                    warn!("cpu_latency_us {us}: {e:#}; running without the request");
+                    None
+                }
+            }
+        });
         info!(
             prefix = %prefix,
             model = %config.model.name,
@@ -270,6 +285,7 @@ impl Daemon {
             subscribers,
             queryable,
             daemon_queryable,
+            wakeup,
         })
     }
 
@@ -289,6 +305,7 @@ impl Daemon {
             subscribers,
             queryable,
             daemon_queryable,
+            wakeup: _wakeup,
         } = self;
         let status_task = tokio::spawn(serve_status(queryable, registry.clone()));
         let info = DaemonInfo {
