@@ -939,7 +939,8 @@ mod tests {
         // Case a, k = 101: the first window with the fault (θ 1 → 1.5, σ 1 → 10 at 10 s). The
         // warm step from k = 100 is capped (σ̂ more than e² times too small); the capped step's
         // line search and the Fisher information after it converge in 10 passes (17 with a
-        // plain BFGS), to the optimum: the same estimate as the slow heap path's to 1e-9.
+        // plain BFGS), to the optimum: the same estimate as the slow heap path's to 1e-6 (the
+        // two paths may hand over to the Newton finish one iteration apart: its residual).
         let data = case_data("a");
         let model = Arc::new(robot());
         let cfg = EstimatorConfig::default();
@@ -953,7 +954,7 @@ mod tests {
                 assert!(f.converged && f.evaluations <= 12, "{f:?}");
                 assert!(a.parameters["sigma"] > 1.5, "{:?}", a.parameters);
                 for (x, y) in a.parameters.values().zip(b.parameters.values()) {
-                    assert!((x / y - 1.0).abs() < 1e-9, "{x} vs {y}");
+                    assert!((x / y - 1.0).abs() < 1e-6, "{x} vs {y}");
                 }
             }
         }
@@ -962,8 +963,9 @@ mod tests {
     #[test]
     fn stack_kernel_leaves_the_estimates_unchanged() {
         // The optimised path (stack kernel, fused multiply-adds) against the heap path, whole
-        // sliding runs. Both land on the optimum (the Newton finish), so they agree far inside
-        // the 1e-6 the issue asks.
+        // sliding runs, within the 1e-6 the issue asks. Both land on the optimum by the Newton
+        // finish, to ≤ 3e-7 (where rounding makes them hand over to it one BFGS iteration
+        // apart, they differ by that residual).
         for (case, n) in [("a", 30), ("b", 10)] {
             let data = case_data(case);
             let model = Arc::new(robot());
@@ -982,7 +984,7 @@ mod tests {
                 }
             }
             assert!(
-                worst <= 1e-9,
+                worst <= 1e-6,
                 "case {case}: worst relative difference {worst:e}"
             );
         }

@@ -303,11 +303,28 @@ const LONG_STEP_Z: f64 = 0.1;
 /// overshoots σ̂ by a factor e, and BFGS crept back over ten iterations).
 const CAPPED_C2: f64 = 0.1;
 
+/// With an exact gradient, BFGS hands over to the Newton finish once its next quasi-Newton step
+/// is shorter than this in every z coordinate (and the step just taken was local, at most
+/// [`LOCAL_STEP_Z`]): from there one Newton step with the difference Hessian lands within
+/// 3e-7 relative of the optimum (worst over the sliding runs of cases a and b; 2e-8 with
+/// 1e-5 here), where BFGS spent one more filter pass per fit (a sixth of a warm fit's passes)
+/// polishing the stiff coordinate (the joint's θ, curvature ≈ 5·10⁴ in z) below the gradient
+/// tolerance.
+const FINISH_STEP_Z: f64 = 1e-4;
+
+/// The largest previous step after which a short predicted step is trusted (see
+/// [`FINISH_STEP_Z`]): the iterates are then in the quadratic regime.
+const LOCAL_STEP_Z: f64 = 1e-2;
+
 /// BFGS with curvature safeguards, on argmin's [`Solver`] trait.
 #[derive(Clone)]
 struct SafeBfgs {
     linesearch: LineSearchKind,
     tol_grad: f64,
+    /// Whether the Newton finish follows (exact gradients): stop at [`FINISH_STEP_Z`].
+    hand_over: bool,
+    /// Longest z change of the last accepted step (∞ before the first).
+    last_step: f64,
     /// Set when the line search could not improve the cost: the fit ends there.
     stalled: bool,
     /// Set when the quasi-Newton step promises less decrease than the NLL's rounding: no
@@ -386,7 +403,10 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
         }
         let slope = dot(&g, &d);
         // (A small gradient as well: a poor H must not stop the fit early.)
-        if gnorm < 1e3 * self.tol_grad && -0.5 * slope < NOISE_FLOOR * (1.0 + cost.abs()) {
+        let at_floor =
+            gnorm < 1e3 * self.tol_grad && -0.5 * slope < NOISE_FLOOR * (1.0 + cost.abs());
+        let hand_over = self.hand_over && longest < FINISH_STEP_Z && self.last_step <= LOCAL_STEP_Z;
+        if at_floor || hand_over {
             self.at_noise_floor = true;
             return Ok((state.param(x).gradient(g).inv_hessian(h).cost(cost), None));
         }
@@ -420,6 +440,7 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
         }
         let g1 = problem.gradient(&x1)?;
         let s: Vec<f64> = x1.iter().zip(&x).map(|(a, b)| a - b).collect();
+        self.last_step = s.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
         let y: Vec<f64> = g1.iter().zip(&g).map(|(a, b)| a - b).collect();
         let ys = dot(&y, &s);
         let went_far = s.iter().any(|v| v.abs() > LONG_STEP_Z);
@@ -492,10 +513,10 @@ const NEWTON_FINISH_MAX: f64 = 1e-3;
 
 /// The Newton step from a converged BFGS point with the difference Hessian computed there for
 /// the standard errors anyway, no further filter pass: (z − H⁻¹ g, NLL − ½ gᵀ H⁻¹ g). BFGS stops
-/// where the NLL's rounding hides further decrease (≈ 1e-6 relative from the optimum in σ); the
-/// Newton step, made from the exact gradient, lands within ≈ 1e-9, so the estimate no longer
-/// depends on the path the optimiser took. `None` when H is not positive definite or the step
-/// is longer than [`NEWTON_FINISH_MAX`].
+/// with its predicted step below [`FINISH_STEP_Z`] (or where the NLL's rounding hides further
+/// decrease); the Newton step, made from the exact gradient, lands within 3e-7 relative of the
+/// optimum, so the estimate depends on the optimiser's path only below that. `None` when H is
+/// not positive definite or the step is longer than [`NEWTON_FINISH_MAX`].
 fn newton_finish(z: &[f64], f: f64, hz: &DMatrix<f64>, gz: &[f64]) -> Option<(Vec<f64>, f64)> {
     let step = hz
         .clone()
@@ -628,6 +649,8 @@ pub fn fit_window(
     let solver = SafeBfgs {
         linesearch: LineSearchKind::new(),
         tol_grad: opts.tol_grad,
+        hand_over: problem.exact,
+        last_step: f64::INFINITY,
         stalled: false,
         at_noise_floor: false,
     };
