@@ -55,11 +55,15 @@ fn cpu_latency_us() -> Option<u32> {
     CPU_LATENCY_US.get().copied().flatten()
 }
 
+/// The flag that passes [`CPU_LATENCY_US`] on to a child process (none when not set).
+fn cpu_latency_args() -> Vec<String> {
+    cpu_latency_us()
+        .map(|us| vec!["--cpu-latency-us".to_string(), us.to_string()])
+        .unwrap_or_default()
+}
+
 /// Starts `kfml serve` with the shipped config on its own port.
 fn spawn_daemon(port: u16, max_streams: usize) -> Child {
-    let latency: Vec<String> = cpu_latency_us()
-        .map(|us| vec!["--cpu-latency-us".into(), us.to_string()])
-        .unwrap_or_default();
     Command::new(kfml_bin())
         .args(["serve", "-c"])
         .arg(repo("config/kfml.json"))
@@ -69,7 +73,7 @@ fn spawn_daemon(port: u16, max_streams: usize) -> Child {
             "--no-multicast-scouting",
         ])
         .args(["--max-streams", &max_streams.to_string()])
-        .args(&latency)
+        .args(cpu_latency_args())
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
@@ -203,11 +207,7 @@ async fn echo(port: u16) {
 fn spawn_echo(port: u16) -> Child {
     Command::new(std::env::current_exe().unwrap())
         .args(["echo", &port.to_string()])
-        .args(
-            cpu_latency_us()
-                .map(|us| vec!["--cpu-latency-us".to_string(), us.to_string()])
-                .unwrap_or_default(),
-        )
+        .args(cpu_latency_args())
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
         .spawn()

@@ -938,7 +938,7 @@ mod tests {
     fn the_fit_at_a_fault_onset_takes_few_filter_passes() {
         // Case a, k = 101: the first window with the fault (θ 1 → 1.5, σ 1 → 10 at 10 s). The
         // warm step from k = 100 is capped (σ̂ more than e² times too small); the capped step's
-        // line search and the Fisher information after it converge in 10 passes (17 with a
+        // line search and the Fisher information after it converge in 8 passes (17 with a
         // plain BFGS), to the optimum: the same estimate as the slow heap path's to 1e-6 (the
         // two paths may hand over to the Newton finish one iteration apart: its residual).
         let data = case_data("a");

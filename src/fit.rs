@@ -327,9 +327,10 @@ struct SafeBfgs {
     last_step: f64,
     /// Set when the line search could not improve the cost: the fit ends there.
     stalled: bool,
-    /// Set when the quasi-Newton step promises less decrease than the NLL's rounding: no
-    /// further progress can be verified, the fit has converged.
-    at_noise_floor: bool,
+    /// Set when the fit has converged: the quasi-Newton step promises less decrease than the
+    /// NLL's rounding (no further progress can be verified), or, with `hand_over`, it is
+    /// shorter than [`FINISH_STEP_Z`].
+    finished: bool,
 }
 
 /// Relative size, to 1 + |NLL|, of a predicted decrease too small to verify: the window NLL is
@@ -407,7 +408,7 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
             gnorm < 1e3 * self.tol_grad && -0.5 * slope < NOISE_FLOOR * (1.0 + cost.abs());
         let hand_over = self.hand_over && longest < FINISH_STEP_Z && self.last_step <= LOCAL_STEP_Z;
         if at_floor || hand_over {
-            self.at_noise_floor = true;
+            self.finished = true;
             return Ok((state.param(x).gradient(g).inv_hessian(h).cost(cost), None));
         }
         let long = longest.min(MAX_STEP_Z) > LONG_STEP_Z;
@@ -476,8 +477,8 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
             .get_gradient()
             .map(|g| dot(g, g).sqrt())
             .unwrap_or(f64::INFINITY);
-        if g < self.tol_grad || self.at_noise_floor {
-            self.at_noise_floor = false;
+        if g < self.tol_grad || self.finished {
+            self.finished = false;
             return TerminationStatus::Terminated(TerminationReason::SolverConverged);
         }
         if self.stalled {
@@ -652,7 +653,7 @@ pub fn fit_window(
         hand_over: problem.exact,
         last_step: f64::INFINITY,
         stalled: false,
-        at_noise_floor: false,
+        finished: false,
     };
     let run = Executor::new(problem, solver)
         .configure(|s| {
