@@ -192,6 +192,25 @@ fn spd_inverse<const R: usize>(l: &SMatrix<f64, R, R>) -> SMatrix<f64, R, R> {
     out
 }
 
+/// Joseph-form update P⁺ = (I − KC) P (I − KC)ᵀ + K R Kᵀ, as in `filter::update` but factored:
+/// with A P = P − K (P Cᵀ)ᵀ it is A P + (K R − A P Cᵀ) Kᵀ — the same expression for any gain K
+/// (nothing assumes K optimal), in N × R × N products instead of N × N × N ones. `pct` = P Cᵀ,
+/// `ct` = Cᵀ; the result is symmetric up to rounding.
+#[inline(always)]
+fn joseph<const FMA: bool, const N: usize, const R: usize>(
+    p: &SMatrix<f64, N, N>,
+    pct: &SMatrix<f64, N, R>,
+    ct: &SMatrix<f64, N, R>,
+    rm: &SMatrix<f64, R, R>,
+    gain: &SMatrix<f64, N, R>,
+) -> SMatrix<f64, N, N> {
+    let ap = p - mm_with::<FMA, N, R, N>(gain, &pct.transpose());
+    ap + mm_with::<FMA, N, R, N>(
+        &(mm_with::<FMA, N, R, R>(gain, rm) - mm_with::<FMA, N, N, R>(&ap, ct)),
+        &gain.transpose(),
+    )
+}
+
 /// Records sample `k`'s Φ in the trace (growing it by at most one entry).
 fn store_phi<const N: usize>(out: &mut Vec<DMatrix<f64>>, k: usize, phi: &SMatrix<f64, N, N>) {
     if out.len() <= k {
@@ -438,13 +457,8 @@ pub fn nll_grad_static<const FMA: bool, const N: usize, const M: usize, const R:
                 }
             }
         }
-        // Joseph-form update, P⁺ = (I − KC) P (I − KC)ᵀ + K R Kᵀ, as in `filter::update` but
-        // factored: with A P = P − K (P Cᵀ)ᵀ it is A P + (K R − A P Cᵀ) Kᵀ — the same
-        // expression for any K (nothing assumes K optimal), in N × R × N products instead of
-        // N × N × N ones.
         x += mm!(&gain, &innov);
-        let ap = p - mm!(&gain, &pct.transpose());
-        p = ap + mm!(&(mm!(&gain, &rm) - mm!(&ap, &ct)), &gain_t);
+        p = joseph::<FMA, N, R>(&p, &pct, &ct, &rm, &gain);
         sym(&mut p);
         if let Some(tr) = trace.as_deref_mut() {
             store_gaussian(&mut tr.filtered, step, &x, &p);
@@ -538,6 +552,32 @@ mod tests {
         assert_eq!(inv, inv.transpose());
         let reference = s.try_inverse().unwrap();
         assert!((inv - reference).amax() <= 1e-12 * reference.amax());
+    }
+
+    #[test]
+    fn the_factored_joseph_update_is_the_joseph_form_for_any_gain() {
+        // The robot joint's sizes, P SPD, C and R as in the model; K the optimal gain and two
+        // others (the Joseph form's point: it is exact for a suboptimal K too).
+        let a = SMatrix::<f64, 4, 4>::from_fn(|i, j| ((i * 4 + j) as f64 * 0.37).sin());
+        let p = a * a.transpose() + SMatrix::<f64, 4, 4>::identity() * 0.1;
+        let c = SMatrix::<f64, 2, 4>::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.5, 0.0);
+        let rm = SMatrix::<f64, 2, 2>::new(1e-2, 1e-4, 1e-4, 4e-2);
+        let pct = p * c.transpose();
+        let optimal = pct * (c * pct + rm).try_inverse().unwrap();
+        let other = SMatrix::<f64, 4, 2>::from_fn(|i, j| 0.1 * (i as f64 - j as f64));
+        for gain in [optimal, other, optimal * 1.7] {
+            let ikc = SMatrix::<f64, 4, 4>::identity() - gain * c;
+            let textbook = ikc * p * ikc.transpose() + gain * rm * gain.transpose();
+            for got in [
+                joseph::<false, 4, 2>(&p, &pct, &c.transpose(), &rm, &gain),
+                joseph::<true, 4, 2>(&p, &pct, &c.transpose(), &rm, &gain),
+            ] {
+                assert!(
+                    (got - textbook).amax() <= 1e-14 * textbook.amax(),
+                    "{got} vs {textbook}"
+                );
+            }
+        }
     }
 
     #[test]
