@@ -7,12 +7,12 @@ use std::hint::black_box;
 use std::sync::Arc;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use kfml::data::{parse_csv, DataSet};
-use kfml::discretize::{discretize, Discretizer};
-use kfml::estimator::{Estimator, EstimatorConfig};
-use kfml::fit::{fit_window, FitOptions};
-use kfml::likelihood::{Span, Trace, WindowLikelihood, WindowPrior};
-use kfml::model::Model;
+use kfml_core::data::{parse_csv, DataSet};
+use kfml_core::discretize::{discretize, Discretizer};
+use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_core::fit::{fit_window, FitOptions};
+use kfml_core::likelihood::{Span, Trace, WindowLikelihood, WindowPrior};
+use kfml_core::model::Model;
 
 fn setup() -> (Model, DataSet) {
     let model = Model::from_json(
@@ -150,10 +150,10 @@ fn bench_smoother(c: &mut Criterion) {
     )
     .unwrap();
     c.bench_function("RTS smoother (N = 30)", |b| {
-        b.iter(|| kfml::smoother::rts(black_box(&trace), 0))
+        b.iter(|| kfml_core::smoother::rts(black_box(&trace), 0))
     });
     c.bench_function("RTS smoother, means only (N = 30)", |b| {
-        b.iter(|| kfml::smoother::rts_means(black_box(&trace), 0))
+        b.iter(|| kfml_core::smoother::rts_means(black_box(&trace), 0))
     });
 }
 

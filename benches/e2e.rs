@@ -33,10 +33,10 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use kfml::model::Model;
-use kfml::sim::{simulate, Scenario};
-use kfml::wire::MeasurementSample;
-use kfml::zenoh_args::{free_local_port, ZenohArgs};
+use kfml_core::model::Model;
+use kfml_core::sim::{simulate, Scenario};
+use kfml_core::wire::MeasurementSample;
+use kfml_io::zenoh_args::{free_local_port, ZenohArgs};
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 

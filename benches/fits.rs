@@ -10,9 +10,9 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use kfml::data::parse_csv;
-use kfml::estimator::{Estimator, EstimatorConfig};
-use kfml::model::Model;
+use kfml_core::data::parse_csv;
+use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_core::model::Model;
 
 fn quantiles(mut v: Vec<f64>) -> (f64, f64, f64, f64) {
     v.sort_by(f64::total_cmp);

@@ -3,9 +3,9 @@
 //! point (nominal by default), the eigenvalues of A, the observability rank of (A, C), and the
 //! exact discretisation Φ, Γ, Λ (first-order hold), Qd at a sampling interval `--dt`.
 //!
-//! Shell code: loading is [`crate::io::load_model`] (which rejects a bad file with the file, the
-//! matrix, the entry and the reason), the numbers come from [`crate::model::Model::matrices`] and
-//! [`crate::discretize::discretize`].
+//! Shell code: loading is [`kfml_io::files::load_model`] (which rejects a bad file with the file, the
+//! matrix, the entry and the reason), the numbers come from [`kfml_core::model::Model::matrices`] and
+//! [`kfml_core::discretize::discretize`].
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -13,8 +13,8 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use nalgebra::DMatrix;
 
-use crate::discretize::discretize;
-use crate::model::{Domain, Model};
+use kfml_core::discretize::discretize;
+use kfml_core::model::{Domain, Model};
 
 /// Which parameter point the matrices are shown at.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]

@@ -3,8 +3,8 @@
 use clap::Args;
 
 use crate::config::EstimatorSettings;
-use crate::detect::Method;
-use crate::estimator::{EstimatorConfig, PriorMode};
+use kfml_core::detect::Method;
+use kfml_core::estimator::{EstimatorConfig, PriorMode};
 
 /// Flags that set up a stream's estimator (`kfml fit`, `kfml serve`, `kfml eval`).
 #[derive(Debug, Clone, Default, Args)]
@@ -44,7 +44,7 @@ pub struct EstimatorArgs {
     pub no_smooth: bool,
     /// Input hold between samples: `zoh` (the paper) or `foh` (linear).
     #[arg(long)]
-    pub hold: Option<crate::discretize::Hold>,
+    pub hold: Option<kfml_core::discretize::Hold>,
     /// A time gap longer than this many median sampling intervals resets the window (0 = never).
     #[arg(long)]
     pub max_gap: Option<f64>,
@@ -77,33 +77,4 @@ impl EstimatorArgs {
     }
 }
 
-/// How log lines are written to stderr (`--log-format`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
-pub enum LogFormat {
-    /// Human-readable lines (coloured on a terminal).
-    #[default]
-    Text,
-    /// One JSON object per line (timestamp, level, target, fields), for log shippers.
-    Json,
-}
-
-/// Starts logging to stderr in `format`; `RUST_LOG` overrides `default_filter`.
-pub fn init_logging(format: LogFormat, default_filter: &str) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_filter));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
-    match format {
-        LogFormat::Text => builder
-            .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-            .init(),
-        // No ANSI escapes inside JSON strings; the span list is noise for a shipper.
-        LogFormat::Json => builder
-            .json()
-            .with_ansi(false)
-            .with_current_span(false)
-            .with_span_list(false)
-            .init(),
-    }
-}
+pub use kfml_io::logging::{init_logging, LogFormat};

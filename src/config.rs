@@ -55,15 +55,14 @@ use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
 use crate::cli::EstimatorArgs;
-use crate::detect::Method;
-use crate::discretize::Hold;
-use crate::estimator::{EstimatorConfig, PriorMode};
-use crate::io::{load_model, read_text};
-use crate::model::Model;
-use crate::zenoh_args::ZenohArgs;
+use kfml_core::detect::Method;
+use kfml_core::discretize::Hold;
+use kfml_core::estimator::{EstimatorConfig, PriorMode};
+use kfml_core::model::Model;
+use kfml_io::files::{load_model, read_text};
+use kfml_io::zenoh_args::ZenohArgs;
 
-/// Default key prefix.
-pub const DEFAULT_PREFIX: &str = "kfml";
+pub use kfml_core::keys::{validate_chunk, validate_prefix, DEFAULT_PREFIX, MAX_STREAM_ID_BYTES};
 /// Default `max_streams`.
 pub const DEFAULT_MAX_STREAMS: usize = 1024;
 /// Default `input_wait_ms`.
@@ -554,46 +553,6 @@ impl ServeConfig {
         }
         Ok(())
     }
-}
-
-/// Checks a key prefix: one or more key chunks, no wildcards, no `#`, `?`, `$` or empty chunk.
-pub fn validate_prefix(prefix: &str) -> Result<(), String> {
-    if prefix.is_empty() {
-        return Err("the prefix is empty".into());
-    }
-    for chunk in prefix.split('/') {
-        if let Err(r) = validate_chunk(chunk) {
-            return Err(format!("prefix {prefix:?}: {r}"));
-        }
-    }
-    Ok(())
-}
-
-/// Longest stream id accepted, bytes.
-pub const MAX_STREAM_ID_BYTES: usize = 255;
-
-/// Checks one key chunk (a stream id): not empty, no `/ * $ # ?`, no leading `@` (Zenoh's
-/// verbatim chunks, which wildcards never match), at most [`MAX_STREAM_ID_BYTES`] bytes.
-pub fn validate_chunk(chunk: &str) -> Result<(), String> {
-    if chunk.is_empty() {
-        return Err("empty key chunk".into());
-    }
-    if chunk.len() > MAX_STREAM_ID_BYTES {
-        return Err(format!(
-            "key chunk of {} bytes (at most {MAX_STREAM_ID_BYTES})",
-            chunk.len()
-        ));
-    }
-    if let Some(c) = chunk
-        .chars()
-        .find(|c| matches!(c, '/' | '*' | '$' | '#' | '?'))
-    {
-        return Err(format!("{chunk:?} contains {c:?}"));
-    }
-    if chunk.starts_with('@') {
-        return Err(format!("{chunk:?} starts with '@'"));
-    }
-    Ok(())
 }
 
 #[cfg(test)]

@@ -2,7 +2,7 @@
 //! loopback (a free port on 127.0.0.1, multicast scouting off).
 //!
 //! The daemon ([`crate::service::Daemon`]) listens; a second session connects, publishes the
-//! scenario with [`crate::simpub::publish`] (by default as fast as the daemon keeps up, one
+//! scenario with [`kfml_io::simpub::publish`] (by default as fast as the daemon keeps up, one
 //! measurement in flight, so every window is fitted) and subscribes to the estimates, fault
 //! events and truth. It prints one line per simulated second and a summary (detection times,
 //! estimates before the fault and at the end against the truth, fits and their mean time), and
@@ -19,15 +19,15 @@ use tokio::sync::{mpsc, oneshot, watch};
 
 use crate::cli::EstimatorArgs;
 use crate::config::ServeConfig;
-use crate::data::DataSet;
-use crate::estimator::EstimatorConfig;
-use crate::io::load_scenario;
-use crate::model::Model;
 use crate::service::Daemon;
-use crate::sim::Scenario;
-use crate::simpub::{publish, simulate_streams, PublishOptions};
-use crate::wire::Estimate;
-use crate::zenoh_args::{free_local_port, ZenohArgs};
+use kfml_core::data::DataSet;
+use kfml_core::estimator::EstimatorConfig;
+use kfml_core::model::Model;
+use kfml_core::sim::Scenario;
+use kfml_core::wire::Estimate;
+use kfml_io::files::load_scenario;
+use kfml_io::simpub::{publish, simulate_streams, PublishOptions};
+use kfml_io::zenoh_args::{free_local_port, ZenohArgs};
 
 /// The paper's cases (SPEC §2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -386,7 +386,7 @@ pub async fn run(opts: DemoOptions) -> Result<DemoSummary> {
     let n_truth = write_lines(&opts.out.join("truth.jsonl"), got.truth.into_iter())?;
     let n_faults = write_lines(&opts.out.join("faults.jsonl"), got.faults.into_iter())?;
     let data_path = opts.out.join("data.csv");
-    std::fs::write(&data_path, crate::data::write_csv(&data, &model))
+    std::fs::write(&data_path, kfml_core::data::write_csv(&data, &model))
         .with_context(|| format!("cannot write {}", data_path.display()))?;
     let estimates: Vec<Estimate> = got.estimates.into_iter().map(|(e, _)| e).collect();
     let figures = crate::report::write_figures(

@@ -13,10 +13,10 @@ use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
 
-use crate::detect::{DetectConfig, Detector, Method, WindowEvidence};
-use crate::estimator::{Estimator, EstimatorConfig};
-use crate::model::Model;
-use crate::sim::{simulate, Scenario, SimError};
+use kfml_core::detect::{DetectConfig, Detector, Method, WindowEvidence};
+use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_core::model::Model;
+use kfml_core::sim::{simulate, Scenario, SimError};
 
 /// The windows of one run and its number of failed fits.
 type RunResult = (Vec<WindowRecord>, u64);
@@ -499,7 +499,7 @@ pub struct EvalArgs {
 pub fn run_cli(args: &EvalArgs) -> anyhow::Result<()> {
     use anyhow::Context;
     use std::io::IsTerminal;
-    let (scenario, model) = crate::io::load_scenario(&args.scenario)?;
+    let (scenario, model) = kfml_io::files::load_scenario(&args.scenario)?;
     // The scenario's suggestions (window, hold) first, then the flags.
     let mut base = EstimatorConfig::default();
     if let Some(n) = scenario.window {

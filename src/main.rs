@@ -11,8 +11,8 @@ use clap::{Parser, Subcommand};
 use kfml::cli::{init_logging, EstimatorArgs, LogFormat};
 use kfml::config::{ServeArgs, ServeConfig};
 use kfml::demo::DemoArgs;
-use kfml::estimator::{Estimator, EstimatorConfig};
-use kfml::io::{load_data, load_model, load_scenario};
+use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_io::files::{load_data, load_model, load_scenario};
 
 /// mimalloc instead of the system allocator: a fit allocates ≈ 200 small blocks (the
 /// optimiser's state, the estimate's maps and JSON) on whichever worker thread runs it, and
@@ -148,9 +148,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
             out,
         } => {
             let (sc, model) = usage(load_scenario(&scenario))?;
-            let data =
-                kfml::sim::simulate(&model, &sc, seed).map_err(|e| Failure::Runtime(e.into()))?;
-            let text = kfml::data::write_csv(&data, &model);
+            let data = kfml_core::sim::simulate(&model, &sc, seed)
+                .map_err(|e| Failure::Runtime(e.into()))?;
+            let text = kfml_core::data::write_csv(&data, &model);
             match out {
                 Some(path) => std::fs::write(&path, text)
                     .with_context(|| format!("cannot write {}", path.display()))?,
@@ -180,9 +180,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
 
 fn fit(
     stream: &str,
-    model: Arc<kfml::model::Model>,
+    model: Arc<kfml_core::model::Model>,
     cfg: EstimatorConfig,
-    data: &kfml::data::DataSet,
+    data: &kfml_core::data::DataSet,
 ) -> Result<()> {
     let mut est = Estimator::new(stream, model, cfg);
     let stdout = std::io::stdout();

@@ -24,11 +24,11 @@ use anyhow::{anyhow, bail, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::data::DataSet;
-use crate::discretize::dt_key;
-use crate::io::{load_data, load_model, read_text};
-use crate::model::Model;
-use crate::wire::{Estimate, Truth};
+use kfml_core::data::DataSet;
+use kfml_core::discretize::dt_key;
+use kfml_core::model::Model;
+use kfml_core::wire::{Estimate, Truth};
+use kfml_io::files::{load_data, load_model, read_text};
 
 /// The flags of `kfml report`.
 #[derive(Debug, Clone, clap::Args)]

@@ -3,9 +3,9 @@
 
 use std::path::Path;
 
-use kfml::estimator::{Estimator, EstimatorConfig};
-use kfml::io::load_scenario;
-use kfml::wire::Estimate;
+use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_core::wire::Estimate;
+use kfml_io::files::load_scenario;
 
 struct Run {
     estimates: Vec<Estimate>,
@@ -14,7 +14,7 @@ struct Run {
 
 fn run_case(scenario: &str, seed: u64) -> Run {
     let (sc, model) = load_scenario(Path::new(scenario)).unwrap();
-    let data = kfml::sim::simulate(&model, &sc, seed).unwrap();
+    let data = kfml_core::sim::simulate(&model, &sc, seed).unwrap();
     let cfg = EstimatorConfig {
         window: sc.window.unwrap(),
         ..Default::default()

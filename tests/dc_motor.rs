@@ -10,9 +10,9 @@ use std::process::{Command, Output};
 use std::time::Duration;
 
 use common::*;
-use kfml::io::load_scenario;
-use kfml::sim::simulate;
-use kfml::wire::Estimate;
+use kfml_core::sim::simulate;
+use kfml_core::wire::Estimate;
+use kfml_io::files::load_scenario;
 
 const MODEL: &str = "config/models/dc-motor.json";
 const SCENARIO: &str = "config/scenarios/dc-motor.json";

@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-use kfml::wire::Estimate;
+use kfml_core::wire::Estimate;
 
 fn fit(data: &str, window: &str, extra: &[&str]) -> Vec<Estimate> {
     let out = Command::new(env!("CARGO_BIN_EXE_kfml"))

@@ -22,13 +22,13 @@ use std::sync::{Arc, LazyLock};
 use std::time::{Duration, Instant};
 
 use kfml::config::InputPairing;
-use kfml::data::{parse_csv, DataSet};
-use kfml::estimator::{Estimator, EstimatorConfig};
-use kfml::model::Model;
 use kfml::service::intake::{parse_input, parse_measurement, Reason, Rejection};
 use kfml::service::pairing::{Pairing, Ready};
 use kfml::service::stream_id;
-use kfml::wire::Estimate;
+use kfml_core::data::{parse_csv, DataSet};
+use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_core::model::Model;
+use kfml_core::wire::Estimate;
 use proptest::prelude::*;
 use serde_json::json;
 

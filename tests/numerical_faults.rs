@@ -7,10 +7,10 @@
 
 use std::sync::Arc;
 
-use kfml::data::{parse_csv, DataSet};
-use kfml::estimator::{Estimator, EstimatorConfig};
-use kfml::model::Model;
-use kfml::wire::Estimate;
+use kfml_core::data::{parse_csv, DataSet};
+use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_core::model::Model;
+use kfml_core::wire::Estimate;
 
 fn robot() -> Arc<Model> {
     let text = include_str!("../config/models/robot-joint.json");

@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use common::*;
-use kfml::zenoh_args::{Mode, ZenohArgs};
+use kfml_io::zenoh_args::{Mode, ZenohArgs};
 
 /// A fresh directory under the system's temp dir, removed on drop.
 struct TempDir(PathBuf);

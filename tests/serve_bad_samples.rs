@@ -7,9 +7,9 @@ mod common;
 use std::time::{Duration, Instant};
 
 use common::*;
-use kfml::io::load_scenario;
-use kfml::sim::simulate;
-use kfml::wire::{InputSample, MeasurementSample};
+use kfml_core::sim::simulate;
+use kfml_core::wire::{InputSample, MeasurementSample};
+use kfml_io::files::load_scenario;
 
 async fn put(p: &zenoh::pubsub::Publisher<'static>, text: String) {
     p.put(text).await.unwrap()
@@ -137,7 +137,7 @@ async fn bad_samples_are_counted_and_change_nothing() {
 async fn held_inputs_and_refused_streams() {
     let (_, model) = load_scenario(&repo("config/scenarios/case-a.json")).unwrap();
     let daemon = InProcessDaemon::start(model.clone(), |c| {
-        c.estimator = kfml::estimator::EstimatorConfig::default();
+        c.estimator = kfml_core::estimator::EstimatorConfig::default();
         c.input_wait = Duration::from_millis(20);
         c.max_streams = 1;
     })

@@ -7,8 +7,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use common::*;
-use kfml::io::load_scenario;
-use kfml::sim::simulate;
+use kfml_core::sim::simulate;
+use kfml_io::files::load_scenario;
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 
@@ -203,7 +203,7 @@ async fn measurements_at_ten_times_fit_capacity() {
         .declare_subscriber("kfml/hot/estimate")
         .callback(move |s| {
             let now = Instant::now();
-            let e: kfml::wire::Estimate =
+            let e: kfml_core::wire::Estimate =
                 serde_json::from_slice(&s.payload().to_bytes()).expect("a whole estimate");
             let at = sent.lock().unwrap()[e.seq as usize];
             lat.lock()

@@ -8,9 +8,9 @@ mod common;
 use std::time::Duration;
 
 use common::*;
-use kfml::io::load_scenario;
-use kfml::sim::simulate;
-use kfml::wire::{InputSample, MeasurementSample};
+use kfml_core::sim::simulate;
+use kfml_core::wire::{InputSample, MeasurementSample};
+use kfml_io::files::load_scenario;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn overflowing_likelihood_and_a_long_gap_are_counted_and_survived() {

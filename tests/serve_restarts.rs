@@ -11,11 +11,11 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use common::*;
-use kfml::data::DataSet;
-use kfml::estimator::Estimator;
-use kfml::io::load_scenario;
-use kfml::sim::simulate;
-use kfml::wire::Estimate;
+use kfml_core::data::DataSet;
+use kfml_core::estimator::Estimator;
+use kfml_core::sim::simulate;
+use kfml_core::wire::Estimate;
+use kfml_io::files::load_scenario;
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 

@@ -10,9 +10,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use common::*;
-use kfml::io::load_scenario;
-use kfml::sim::simulate;
-use kfml::wire::{InputSample, MeasurementSample};
+use kfml_core::sim::simulate;
+use kfml_core::wire::{InputSample, MeasurementSample};
+use kfml_io::files::load_scenario;
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 
@@ -170,7 +170,7 @@ async fn sigterm_under_load(extra: &[&str]) -> (u64, u64, u64, Duration) {
     let raw = raw.lock().unwrap().clone();
     let mut seqs: BTreeMap<String, Vec<u64>> = BTreeMap::new();
     for (i, bytes) in raw.iter().enumerate() {
-        let e: kfml::wire::Estimate = serde_json::from_slice(bytes).unwrap_or_else(|err| {
+        let e: kfml_core::wire::Estimate = serde_json::from_slice(bytes).unwrap_or_else(|err| {
             panic!(
                 "estimate {i} is not whole JSON ({err}): {}",
                 String::from_utf8_lossy(bytes)

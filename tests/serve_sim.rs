@@ -9,9 +9,9 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use common::*;
-use kfml::io::load_scenario;
-use kfml::sim::simulate;
-use kfml::wire::FaultEvent;
+use kfml_core::sim::simulate;
+use kfml_core::wire::FaultEvent;
+use kfml_io::files::load_scenario;
 
 /// Runs sim-publisher to the end against the daemon on `port`.
 fn run_sim(port: u16, extra: &[&str]) {

@@ -1,5 +1,5 @@
 //! `sim-publisher`: simulates a kfml scenario and publishes its inputs, measurements and truth
-//! over Zenoh (SPEC §4, §5). Thin over `kfml::sim` and `kfml::simpub`.
+//! over Zenoh (SPEC §4, §5). Thin over `kfml_core::sim` and `kfml_io::simpub`.
 //!
 //! `--streams K` publishes K robots `<stream>-0 … <stream>-{K−1}`, stream i simulated with seed
 //! `S + i`. `--record FILE` writes the simulated CSV (the format `kfml fit` reads); with K > 1,
@@ -14,10 +14,10 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use clap::Parser;
 
-use kfml::config::validate_chunk;
-use kfml::io::load_scenario;
-use kfml::simpub::{publish, simulate_streams, PublishOptions, SimStream};
-use kfml::zenoh_args::ZenohArgs;
+use kfml_core::keys::validate_chunk;
+use kfml_io::files::load_scenario;
+use kfml_io::simpub::{publish, simulate_streams, PublishOptions, SimStream};
+use kfml_io::zenoh_args::ZenohArgs;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -48,7 +48,7 @@ struct Cli {
     #[arg(long, default_value_t = 10.0)]
     wait: f64,
     /// Key prefix.
-    #[arg(long, default_value = kfml::config::DEFAULT_PREFIX)]
+    #[arg(long, default_value = kfml_core::keys::DEFAULT_PREFIX)]
     prefix: String,
     /// Write the simulated data as CSV (one file per stream with --streams > 1).
     #[arg(long, value_name = "FILE")]
@@ -62,7 +62,7 @@ struct Cli {
     stagger: bool,
     /// Log lines on stderr: `text` or `json` (one object per line).
     #[arg(long, value_enum, default_value = "text")]
-    log_format: kfml::cli::LogFormat,
+    log_format: kfml_io::logging::LogFormat,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -86,10 +86,10 @@ fn record_path(base: &Path, name: &str, count: usize) -> PathBuf {
     base.with_file_name(file)
 }
 
-fn record(base: &Path, streams: &[SimStream], model: &kfml::model::Model) -> Result<()> {
+fn record(base: &Path, streams: &[SimStream], model: &kfml_core::model::Model) -> Result<()> {
     for s in streams {
         let path = record_path(base, &s.name, streams.len());
-        std::fs::write(&path, kfml::data::write_csv(&s.data, model))
+        std::fs::write(&path, kfml_core::data::write_csv(&s.data, model))
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())
@@ -98,7 +98,7 @@ fn record(base: &Path, streams: &[SimStream], model: &kfml::model::Model) -> Res
 async fn run(cli: Cli) -> Result<(), Failure> {
     let (scenario, model) = load_scenario(&cli.scenario).map_err(Failure::Usage)?;
     validate_chunk(&cli.stream).map_err(|r| Failure::Usage(anyhow::anyhow!("--stream: {r}")))?;
-    kfml::config::validate_prefix(&cli.prefix)
+    kfml_core::keys::validate_prefix(&cli.prefix)
         .map_err(|r| Failure::Usage(anyhow::anyhow!("--prefix: {r}")))?;
     if !(cli.wait.is_finite() && cli.wait >= 0.0) {
         return Err(Failure::Usage(anyhow::anyhow!(
@@ -147,7 +147,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
         &streams,
         &opts,
         &mut on_progress,
-        kfml::service::shutdown_signal(),
+        kfml_io::shutdown_signal(),
     )
     .await;
     if let Some(b) = &bar {
@@ -169,7 +169,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    kfml::cli::init_logging(cli.log_format, "warn,sim_publisher=info");
+    kfml_io::logging::init_logging(cli.log_format, "warn,sim_publisher=info");
     let runtime = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -10,7 +10,7 @@ use std::fmt;
 
 use serde_json::Value;
 
-use crate::wire::{InputSample, MeasurementSample};
+use kfml_core::wire::{InputSample, MeasurementSample};
 
 /// Why a sample was rejected. The `key()` names are the keys of `counts.rejected` in status.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]

@@ -55,8 +55,8 @@ use zenoh::key_expr::KeyExpr;
 use zenoh::sample::Sample;
 
 use crate::config::{validate_chunk, OnTimeReset, ServeConfig};
-use crate::estimator::Estimator;
-use crate::wire::{InputSample, MeasurementSample};
+use kfml_core::estimator::Estimator;
+use kfml_core::wire::{InputSample, MeasurementSample};
 
 use intake::{parse_input, parse_measurement, Reason, Rejection};
 use pairing::{Pairing, Ready};
@@ -79,29 +79,7 @@ pub async fn run(config: ServeConfig, shutdown: impl Future<Output = ()>) -> Res
     Daemon::start(config).await?.run(shutdown).await
 }
 
-/// Resolves on SIGINT or SIGTERM (Ctrl-C only, off Unix).
-pub async fn shutdown_signal() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{signal, SignalKind};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = term.recv() => {}
-                }
-            }
-            Err(e) => {
-                warn!("cannot listen for SIGTERM: {e}");
-                let _ = tokio::signal::ctrl_c().await;
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-    }
-}
+pub use kfml_io::shutdown_signal;
 
 /// Totals at the end of a run.
 #[derive(Debug, Clone, Default, PartialEq)]

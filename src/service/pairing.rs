@@ -21,9 +21,9 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use crate::config::InputPairing;
-use crate::discretize::dt_key;
-use crate::estimator::{check_sample, SampleError};
-use crate::wire::{InputSample, MeasurementSample};
+use kfml_core::discretize::dt_key;
+use kfml_core::estimator::{check_sample, SampleError};
+use kfml_core::wire::{InputSample, MeasurementSample};
 
 use super::intake::{Reason, Rejection};
 

@@ -12,7 +12,7 @@ use zenoh::key_expr::KeyExpr;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
-use crate::wire::{Estimate, FaultEvent};
+use kfml_core::wire::{Estimate, FaultEvent};
 
 /// Opens the outputs of a stream (called once per stream, from a worker thread).
 pub trait Sink: Send + Sync + 'static {

@@ -10,9 +10,9 @@ use indexmap::IndexMap;
 use serde::{Deserialize, Serialize};
 use tracing::{error, warn};
 
-use crate::estimator::{Estimator, SampleError};
-use crate::model::Model;
-use crate::wire::{Estimate, FaultEvent, ParameterDeviation};
+use kfml_core::estimator::{Estimator, SampleError};
+use kfml_core::model::Model;
+use kfml_core::wire::{Estimate, FaultEvent, ParameterDeviation};
 
 use super::intake::Reason;
 use super::pairing::Ready;

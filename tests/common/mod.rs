@@ -10,12 +10,12 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use kfml::config::ConfigFile;
-use kfml::data::DataSet;
-use kfml::estimator::{Estimator, EstimatorConfig};
-use kfml::model::Model;
 use kfml::service::stream::StreamStatus;
-use kfml::wire::Estimate;
-use kfml::zenoh_args::{free_local_port, ZenohArgs};
+use kfml_core::data::DataSet;
+use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_core::model::Model;
+use kfml_core::wire::Estimate;
+use kfml_io::zenoh_args::{free_local_port, ZenohArgs};
 use serde_json::Value;
 
 /// A path in the repository.
@@ -321,7 +321,7 @@ pub fn proc_status_kb(pid: u32, field: &str) -> u64 {
 
 /// A measurement payload with its input, `{"t", "y", "u"}` (needs no input sample).
 pub fn measurement_with_u(t: f64, y: &[f64], u: &[f64]) -> String {
-    serde_json::to_string(&kfml::wire::MeasurementSample {
+    serde_json::to_string(&kfml_core::wire::MeasurementSample {
         t,
         y: y.to_vec(),
         u: Some(u.to_vec()),
@@ -372,9 +372,9 @@ impl DaemonProc {
 pub async fn open_mode(mode: &str, connect: Option<u16>, listen: Option<u16>) -> zenoh::Session {
     let mut args = ZenohArgs::loopback(listen, connect);
     args.mode = Some(if mode == "client" {
-        kfml::zenoh_args::Mode::Client
+        kfml_io::zenoh_args::Mode::Client
     } else {
-        kfml::zenoh_args::Mode::Peer
+        kfml_io::zenoh_args::Mode::Peer
     });
     zenoh::open(args.to_config().unwrap())
         .await

@@ -460,7 +460,8 @@ mod tests {
     fn nll_matches_reference_checkpoints() {
         let model = Model::from_json(crate::testdata::ROBOT, "robot-joint.json").unwrap();
         let refs: serde_json::Value =
-            serde_json::from_str(include_str!("../tests/data/reference_values.json")).unwrap();
+            serde_json::from_str(include_str!("../../../tests/data/reference_values.json"))
+                .unwrap();
         let mut lik = WindowLikelihood::new(&model);
         let mut worst: f64 = 0.0;
         let mut count = 0;

@@ -786,8 +786,8 @@ mod tests {
     /// Rows of the peer's sliding run: (θ̂, σ̂) at each M.
     fn peer(case: &str) -> Vec<(f64, f64)> {
         let text = match case {
-            "a" => include_str!("../tests/data/case_a_seed1.peer-results.csv"),
-            _ => include_str!("../tests/data/case_b_seed1.peer-results.csv"),
+            "a" => include_str!("../../../tests/data/case_a_seed1.peer-results.csv"),
+            _ => include_str!("../../../tests/data/case_b_seed1.peer-results.csv"),
         };
         text.lines()
             .skip(1)
@@ -903,7 +903,7 @@ mod tests {
         // Case a with jittered sample times: every fit converges and θ̂ stays accurate. Windows
         // over the input step at 5 s are left out: with jitter the step falls between samples,
         // where the zero-order hold of the sampled input is a model error, not a filter error.
-        let text = include_str!("../config/scenarios/case-a.json");
+        let text = include_str!("../../../config/scenarios/case-a.json");
         let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
         v["jitter"] = serde_json::json!(0.01);
         let sc = crate::sim::Scenario::from_json(&v.to_string(), "jitter.json").unwrap();

@@ -233,7 +233,7 @@ mod tests {
     #[test]
     fn reads_the_peer_data_file() {
         let d = parse_csv(
-            include_str!("../tests/data/case_a_seed1.data.csv"),
+            include_str!("../../../tests/data/case_a_seed1.data.csv"),
             &robot(),
             "a.csv",
         )
@@ -249,7 +249,7 @@ mod tests {
     fn round_trips_bit_for_bit() {
         let m = robot();
         let d = parse_csv(
-            include_str!("../tests/data/case_b_seed1.data.csv"),
+            include_str!("../../../tests/data/case_b_seed1.data.csv"),
             &m,
             "b.csv",
         )

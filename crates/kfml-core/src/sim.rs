@@ -989,9 +989,9 @@ mod tests {
     use super::*;
     use crate::testdata::robot;
 
-    const CASE_A: &str = include_str!("../config/scenarios/case-a.json");
-    const CASE_B: &str = include_str!("../config/scenarios/case-b.json");
-    const SIGMA_FAULT: &str = include_str!("../config/scenarios/sigma-fault.json");
+    const CASE_A: &str = include_str!("../../../config/scenarios/case-a.json");
+    const CASE_B: &str = include_str!("../../../config/scenarios/case-b.json");
+    const SIGMA_FAULT: &str = include_str!("../../../config/scenarios/sigma-fault.json");
 
     /// A scalar model dx = (−λx + b u) dt + g dW, y = x + v, v ~ N(0, rv).
     fn scalar_model(lambda: f64, b: f64, g: f64, rv: f64) -> Model {

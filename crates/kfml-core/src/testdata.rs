@@ -6,7 +6,7 @@ use crate::data::{parse_csv, DataSet};
 use crate::model::Model;
 
 /// The robot joint model file.
-pub const ROBOT: &str = include_str!("../config/models/robot-joint.json");
+pub const ROBOT: &str = include_str!("../../../config/models/robot-joint.json");
 
 /// The robot joint model.
 pub fn robot() -> Model {
@@ -16,8 +16,8 @@ pub fn robot() -> Model {
 /// The peer's simulated data of case `a` or `b`, seed 1.
 pub fn case_data(case: &str) -> DataSet {
     let text = match case {
-        "a" => include_str!("../tests/data/case_a_seed1.data.csv"),
-        "b" => include_str!("../tests/data/case_b_seed1.data.csv"),
+        "a" => include_str!("../../../tests/data/case_a_seed1.data.csv"),
+        "b" => include_str!("../../../tests/data/case_b_seed1.data.csv"),
         _ => panic!("no case {case}"),
     };
     parse_csv(text, &robot(), case).unwrap()

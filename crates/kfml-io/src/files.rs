@@ -5,9 +5,9 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 
-use crate::data::{parse_csv, DataSet};
-use crate::model::Model;
-use crate::sim::Scenario;
+use kfml_core::data::{parse_csv, DataSet};
+use kfml_core::model::Model;
+use kfml_core::sim::Scenario;
 
 /// Reads a text file, naming it in the error.
 pub fn read_text(path: &Path) -> Result<String> {

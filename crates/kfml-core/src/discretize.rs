@@ -427,7 +427,8 @@ mod tests {
     fn robot_joint_matches_reference_values() {
         let model = Model::from_json(crate::testdata::ROBOT, "robot-joint.json").unwrap();
         let refs: serde_json::Value =
-            serde_json::from_str(include_str!("../tests/data/reference_values.json")).unwrap();
+            serde_json::from_str(include_str!("../../../tests/data/reference_values.json"))
+                .unwrap();
         let mut cached = Discretizer::new(true);
         let entries = refs["discretization"].as_array().unwrap();
         assert_eq!(entries.len(), 4);

@@ -24,11 +24,11 @@ use zenoh::bytes::Encoding;
 use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
 
-use crate::data::DataSet;
-use crate::discretize::dt_key;
-use crate::model::Model;
-use crate::sim::{simulate, Scenario};
-use crate::wire::{InputSample, MeasurementSample, Truth};
+use kfml_core::data::DataSet;
+use kfml_core::discretize::dt_key;
+use kfml_core::model::Model;
+use kfml_core::sim::{simulate, Scenario};
+use kfml_core::wire::{InputSample, MeasurementSample, Truth};
 
 /// One simulated stream: its id and its data (with truth).
 #[derive(Debug, Clone)]
@@ -91,7 +91,7 @@ pub struct PublishOptions {
 impl Default for PublishOptions {
     fn default() -> Self {
         PublishOptions {
-            prefix: crate::config::DEFAULT_PREFIX.to_string(),
+            prefix: kfml_core::keys::DEFAULT_PREFIX.to_string(),
             speed: 1.0,
             in_flight: None,
             match_timeout: Duration::from_secs(10),

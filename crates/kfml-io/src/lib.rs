@@ -1,0 +1,42 @@
+//! # kfml-io — the I/O shared by the `kfml` command and `sim-publisher`
+//!
+//! - [`files`]: loading model, scenario and data files, naming the file in every error;
+//! - [`zenoh_args`]: the Zenoh flags every command takes (`-m`, `-e`, `-l`,
+//!   `--no-multicast-scouting`, `--zenoh-config`, `--cfg`) turned into one `zenoh::Config`;
+//! - [`logging`]: `--log-format text|json` and the `tracing` subscriber;
+//! - [`simpub`]: publishing simulated streams (the core's simulator) over Zenoh, used by
+//!   `sim-publisher` and `kfml demo`;
+//! - [`shutdown_signal`]: SIGINT / SIGTERM as a future.
+//!
+//! It depends on the estimation core (`kfml-core`) and on Zenoh, never on the daemon.
+
+pub mod files;
+pub mod logging;
+pub mod simpub;
+pub mod zenoh_args;
+
+use tracing::warn;
+
+/// Resolves on SIGINT or SIGTERM (Ctrl-C only, off Unix).
+pub async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            Err(e) => {
+                warn!("cannot listen for SIGTERM: {e}");
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
