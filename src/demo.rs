@@ -10,6 +10,7 @@
 //! `<out>/faults.jsonl`, the simulated data as `<out>/data.csv`, and the figures of
 //! [`crate::report`] (`parameters.svg`, `state-error.svg`, `outputs.svg`, `fault-timeline.svg`).
 
+use kfml_core::keys::Keys;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -303,7 +304,7 @@ pub async fn run(opts: DemoOptions) -> Result<DemoSummary> {
         (Topic::Truth, "truth"),
     ] {
         let tx = tx.clone();
-        let key = format!("{prefix}/robot/{suffix}");
+        let key = Keys::new(prefix.as_str()).stream("robot", suffix);
         let sub = session
             .declare_subscriber(key.clone())
             .callback(move |sample| {

@@ -23,20 +23,20 @@ const IDLE_POLL: Duration = Duration::from_millis(2);
 
 /// The queue of streams with work, shared by the receiver and the workers.
 #[derive(Default)]
-struct Ready {
-    queue: Mutex<ReadyQueue>,
+struct RunQueue {
+    queue: Mutex<RunQueueState>,
     wake: Condvar,
     /// Streams queued or running (each counted once, until its work queue is empty).
     busy: AtomicUsize,
 }
 
 #[derive(Default)]
-struct ReadyQueue {
+struct RunQueueState {
     streams: VecDeque<Arc<StreamShared>>,
     closed: bool,
 }
 
-impl Ready {
+impl RunQueue {
     fn push(&self, stream: Arc<StreamShared>) {
         lock(&self.queue).streams.push_back(stream);
         self.wake.notify_one();
@@ -60,7 +60,7 @@ impl Ready {
 /// A fixed pool of fit worker threads; they stop once it is closed (or dropped) and the
 /// queue is empty.
 pub(crate) struct FitPool {
-    ready: Arc<Ready>,
+    ready: Arc<RunQueue>,
     /// Set by [`FitPool::abort`]: the workers drop the queued work.
     abort: Arc<AtomicBool>,
 }
@@ -68,7 +68,7 @@ pub(crate) struct FitPool {
 impl FitPool {
     /// Starts `workers` (≥ 1) threads publishing through `sink`.
     pub fn start(workers: usize, sink: Arc<dyn Sink>) -> Result<FitPool> {
-        let ready = Arc::new(Ready::default());
+        let ready = Arc::new(RunQueue::default());
         let abort = Arc::new(AtomicBool::new(false));
         let pool = FitPool {
             ready: ready.clone(),
@@ -130,7 +130,7 @@ impl Drop for FitPool {
 }
 
 /// A worker's loop: run the stream at the head, put it back at the tail if it has more work.
-fn work(ready: &Ready, sink: &dyn Sink, abort: &AtomicBool) {
+fn work(ready: &RunQueue, sink: &dyn Sink, abort: &AtomicBool) {
     while let Some(stream) = ready.pop() {
         if catch_unwind(AssertUnwindSafe(|| stream.run_batch(sink, abort))).is_err() {
             error!(stream = %stream.name, "fit worker panicked; the stream carries on");

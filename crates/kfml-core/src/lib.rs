@@ -26,12 +26,12 @@
 //! - [`sim`]: the simulator of the model class and scenario files;
 //! - [`data`], [`wire`]: CSV data and the JSON payloads of the wire contract.
 //!
-//! The shell around it: [`io`] (loading files), [`cli`] and [`config`] (flags and the daemon's
-//! config file), [`zenoh_args`] (the Zenoh flags → one `zenoh::Config`), [`service`] (the
-//! daemon: intake, input pairing, fit workers, publishing, status), [`simpub`] (publishing
-//! simulated streams, shared by `sim-publisher` and the demo), [`demo`], [`eval`], [`check`]
-//! (`kfml check`: a model file's matrices and discretisation), [`report`] (`kfml report`: SVG
-//! figures of a run) and the `kfml` binary.
+//! - [`keys`]: the Zenoh key expressions of the wire contract and the checks of a prefix and a
+//!   stream id.
+//!
+//! The shell around it is other crates: `kfml-io` (loading files, the Zenoh flags, logging,
+//! publishing simulated streams), `kfml` (the command, its config file, the Zenoh daemon) and
+//! `sim-publisher`. Nothing here depends on them.
 //!
 //! ## The paper's equations and where they are implemented
 //!

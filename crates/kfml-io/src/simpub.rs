@@ -13,6 +13,7 @@
 //! Before the first sample it waits until a subscriber matches its input and measurement
 //! publishers, so nothing is lost while the daemon's subscriptions propagate.
 
+use kfml_core::keys::Keys;
 use std::future::Future;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -201,7 +202,7 @@ pub async fn publish(
 
     let mut pubs = Vec::with_capacity(streams.len());
     for s in streams {
-        let key = |what: &str| format!("{prefix}/{}/{what}", s.name);
+        let key = |what: &str| Keys::new(prefix).stream(&s.name, what);
         pubs.push(StreamPublishers {
             input: if m > 0 {
                 Some(declare(session, key("input")).await?)
@@ -224,7 +225,7 @@ pub async fn publish(
     let mut _estimate_subs = Vec::new();
     if opts.in_flight.is_some() {
         for (i, s) in streams.iter().enumerate() {
-            let key = format!("{prefix}/{}/estimate", s.name);
+            let key = Keys::new(prefix).estimate(&s.name);
             let state = progress_state.clone();
             let sub = session
                 .declare_subscriber(key.clone())

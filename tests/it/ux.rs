@@ -1,14 +1,12 @@
 //! What users expect of the commands: `--version`, `--log-format json`, `kfml check`,
 //! `kfml report`, and a README config reference that matches the config struct.
 
-mod common;
-
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use serde_json::Value;
 
 fn temp_dir(name: &str) -> PathBuf {
@@ -76,8 +74,13 @@ fn serve_logs_json_lines() {
     let serving: Value = lines
         .iter()
         .map(|l| serde_json::from_str::<Value>(l).unwrap())
-        .find(|v| v["target"] == "kfml::service")
-        .expect("a kfml::service line");
+        // The service's modules log under `kfml::service::…` (`RUST_LOG=kfml::service=debug`).
+        .find(|v| {
+            v["target"]
+                .as_str()
+                .is_some_and(|t| t.starts_with("kfml::service") && v["fields"]["model"].is_string())
+        })
+        .expect("a kfml::service start-up line");
     assert_eq!(serving["fields"]["model"], "robot-joint", "{serving}");
     assert_eq!(serving["fields"]["window"], 30, "{serving}");
     assert_eq!(serving["level"], "INFO");

@@ -13,13 +13,18 @@ use kfml_core::model::Model;
 use kfml_core::wire::Estimate;
 
 fn robot() -> Arc<Model> {
-    let text = include_str!("../config/models/robot-joint.json");
+    let text = include_str!("../../config/models/robot-joint.json");
     Arc::new(Model::from_json(text, "robot-joint.json").unwrap())
 }
 
 /// Case a, seed 1 (the peer's data): 315 samples, dt = 0.1 s.
 fn case_a(model: &Model) -> DataSet {
-    parse_csv(include_str!("data/case_a_seed1.data.csv"), model, "case a").unwrap()
+    parse_csv(
+        include_str!("../data/case_a_seed1.data.csv"),
+        model,
+        "case a",
+    )
+    .unwrap()
 }
 
 /// Runs the robot estimator over case a, `alter(k, t, u, y)` changing sample k first.

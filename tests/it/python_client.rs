@@ -6,14 +6,12 @@
 //! it the test makes its own venv under cargo's target tmp dir and pip-installs eclipse-zenoh
 //! there. A failed install fails the test: the client is part of what is tested.
 
-mod common;
-
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use serde_json::Value;
 
 const ZENOH_PY: &str = "1.10.2";

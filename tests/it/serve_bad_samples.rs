@@ -2,11 +2,9 @@
 //! `Daemon`, over real Zenoh sessions on loopback) are counted by reason and change nothing:
 //! the stream's estimates equal a clean in-process run of the same data.
 
-mod common;
-
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use kfml_core::sim::simulate;
 use kfml_core::wire::{InputSample, MeasurementSample};
 use kfml_io::files::load_scenario;
@@ -15,7 +13,7 @@ async fn put(p: &zenoh::pubsub::Publisher<'static>, text: String) {
     p.put(text).await.unwrap()
 }
 
-use common::json_publisher as publisher;
+use crate::common::json_publisher as publisher;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_samples_are_counted_and_change_nothing() {

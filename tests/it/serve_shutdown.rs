@@ -2,14 +2,12 @@
 //! accepted are all published before it goes — or, under a load the drain timeout cannot
 //! finish, dropped and counted; either way only whole estimates are published.
 
-mod common;
-
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use kfml_core::sim::simulate;
 use kfml_core::wire::{InputSample, MeasurementSample};
 use kfml_io::files::load_scenario;

@@ -3,14 +3,12 @@
 //! `on_time_reset` policies), and a `zenohd` router killed and restarted under client-mode
 //! sessions. In each, no estimate of an accepted measurement is lost while the daemon is up.
 
-mod common;
-
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use kfml_core::data::DataSet;
 use kfml_core::estimator::Estimator;
 use kfml_core::sim::simulate;
@@ -249,17 +247,16 @@ async fn publisher_restarts() {
     }
 }
 
-/// The zenohd binary: `KFML_ZENOHD`, else `<target dir>/zenohd/bin/zenohd` (where `.ci/run`
-/// installs it). Missing: a failure under CI (`CI` or `KFML_ZENOHD` set), else a skip.
+/// The zenohd binary: `KFML_ZENOHD`, else `~/.cache/kfml/zenohd/bin/zenohd` (where `.ci/run`
+/// installs it, outside the clone). Missing: a failure under CI (`CI` or `KFML_ZENOHD` set),
+/// else a skip.
 fn zenohd() -> Option<PathBuf> {
     let explicit = std::env::var_os("KFML_ZENOHD").map(PathBuf::from);
     let path = explicit.clone().unwrap_or_else(|| {
-        let target = kfml_bin()
-            .parent()
-            .and_then(|p| p.parent())
-            .expect("target dir")
-            .to_path_buf();
-        target.join("zenohd/bin/zenohd")
+        let home = std::env::var_os("HOME")
+            .map(PathBuf::from)
+            .unwrap_or_default();
+        home.join(".cache/kfml/zenohd/bin/zenohd")
     });
     if path.exists() {
         return Some(path);

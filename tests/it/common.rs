@@ -33,17 +33,43 @@ pub fn kfml_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_kfml"))
 }
 
-/// The `sim-publisher` binary, built next to `kfml` (another crate of the workspace, so cargo
-/// does not build it for this test).
+/// The `sim-publisher` binary, built next to `kfml` by the same cargo and profile on first use:
+/// it is another package of the workspace, so `cargo test` does not build it for this test
+/// binary, and a binary left from an earlier build would test old code.
 pub fn sim_publisher_bin() -> PathBuf {
-    let p = kfml_bin().with_file_name(format!("sim-publisher{}", std::env::consts::EXE_SUFFIX));
-    assert!(
-        p.exists(),
-        "{} not found: build it first with `cargo build --release --workspace --bins` \
-         (the same profile as the tests)",
-        p.display()
-    );
-    p
+    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let kfml = kfml_bin();
+            let profile_dir = kfml.parent().expect("the profile dir");
+            let target_dir = profile_dir.parent().expect("the target dir");
+            let profile = match profile_dir.file_name().and_then(|n| n.to_str()) {
+                Some("debug") => "dev",
+                Some(other) => other,
+                None => panic!("no profile dir above {}", kfml.display()),
+            };
+            let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+            let status = Command::new(cargo)
+                .args([
+                    "build",
+                    "--quiet",
+                    "-p",
+                    "sim-publisher",
+                    "--bin",
+                    "sim-publisher",
+                ])
+                .args(["--profile", profile])
+                .arg("--target-dir")
+                .arg(target_dir)
+                .current_dir(env!("CARGO_MANIFEST_DIR"))
+                .status()
+                .expect("run cargo to build sim-publisher");
+            assert!(status.success(), "building sim-publisher failed: {status}");
+            let p = kfml.with_file_name(format!("sim-publisher{}", std::env::consts::EXE_SUFFIX));
+            assert!(p.exists(), "{} not found after building it", p.display());
+            p
+        })
+        .clone()
 }
 
 /// The daemon's estimator settings from `config/kfml.json` (what `kfml serve -c` uses).

@@ -1,10 +1,8 @@
 //! The `kfml serve` and `kfml demo` command lines: exit codes, error messages, outputs.
 
-mod common;
-
 use std::process::Command;
 
-use common::*;
+use crate::common::*;
 
 /// A config with a misspelt key: exit 2, the message names the file and the key.
 #[test]

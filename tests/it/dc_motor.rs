@@ -3,13 +3,11 @@
 //! `kfml check`, `kfml simulate`, `kfml fit`, `kfml report`, then `kfml serve --model` with
 //! `sim-publisher` on the same scenario.
 
-mod common;
-
 use std::path::Path;
 use std::process::{Command, Output};
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use kfml_core::sim::simulate;
 use kfml_core::wire::Estimate;
 use kfml_io::files::load_scenario;

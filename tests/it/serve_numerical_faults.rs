@@ -3,11 +3,9 @@
 //! one estimate per measurement, in order — the failed fits and the window reset are counted in
 //! status, and the estimates equal an in-process run of the same data.
 
-mod common;
-
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use kfml_core::sim::simulate;
 use kfml_core::wire::{InputSample, MeasurementSample};
 use kfml_io::files::load_scenario;

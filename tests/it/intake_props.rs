@@ -41,7 +41,7 @@ const WAIT: Duration = Duration::from_millis(100);
 /// The robot joint model, parsed once.
 fn robot() -> Arc<Model> {
     static MODEL: LazyLock<Arc<Model>> = LazyLock::new(|| {
-        let text = include_str!("../config/models/robot-joint.json");
+        let text = include_str!("../../config/models/robot-joint.json");
         Arc::new(Model::from_json(text, "robot-joint.json").unwrap())
     });
     MODEL.clone()
@@ -51,7 +51,7 @@ fn robot() -> Arc<Model> {
 fn case_a() -> &'static DataSet {
     static DATA: LazyLock<DataSet> = LazyLock::new(|| {
         parse_csv(
-            include_str!("data/case_a_seed1.data.csv"),
+            include_str!("../data/case_a_seed1.data.csv"),
             &robot(),
             "case a",
         )
@@ -786,7 +786,7 @@ proptest! {
 
     #[test]
     fn mutated_model_files_never_panic(pos in 0usize..2000, byte in any::<u8>()) {
-        let mut text = include_str!("../config/models/robot-joint.json").as_bytes().to_vec();
+        let mut text = include_str!("../../config/models/robot-joint.json").as_bytes().to_vec();
         let i = pos % text.len();
         text[i] = byte;
         if let Ok(s) = String::from_utf8(text) {

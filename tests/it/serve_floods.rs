@@ -1,12 +1,10 @@
 //! Floods against `kfml serve` (a child process, over Zenoh on loopback): 100 000 distinct
 //! stream ids, idle streams, and measurements at 10× the daemon's fit capacity.
 
-mod common;
-
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use kfml_core::sim::simulate;
 use kfml_io::files::load_scenario;
 use zenoh::bytes::Encoding;

@@ -3,13 +3,11 @@
 //! credentials, or with a wrong password, cannot connect, publish or subscribe; one with
 //! credentials works.
 
-mod common;
-
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use kfml_io::zenoh_args::{Mode, ZenohArgs};
 
 /// A fresh directory under the system's temp dir, removed on drop.

@@ -3,12 +3,10 @@
 //! The simulator runs `--speed 0 --in-flight 1` (as fast as the daemon keeps up, lockstep), so
 //! every window is fitted and the estimates are the deterministic output of the estimator.
 
-mod common;
-
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use kfml_core::sim::simulate;
 use kfml_core::wire::FaultEvent;
 use kfml_io::files::load_scenario;
