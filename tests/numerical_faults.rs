@@ -9,6 +9,8 @@ use std::sync::Arc;
 
 use kfml_core::data::{parse_csv, DataSet};
 use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_core::filter::FilterError;
+use kfml_core::fit::FitError;
 use kfml_core::model::Model;
 use kfml_core::wire::Estimate;
 
@@ -27,21 +29,37 @@ fn run(
     cfg: EstimatorConfig,
     alter: impl Fn(usize, &mut f64, &mut [f64], &mut [f64]),
 ) -> (Vec<Estimate>, Estimator) {
+    let (ests, _, est) = run_typed(cfg, alter);
+    (ests, est)
+}
+
+/// [`run`], with each sample's typed fit failure beside its estimate.
+fn run_typed(
+    cfg: EstimatorConfig,
+    alter: impl Fn(usize, &mut f64, &mut [f64], &mut [f64]),
+) -> (Vec<Estimate>, Vec<Option<FitError>>, Estimator) {
     let model = robot();
     let data = case_a(&model);
     let mut est = Estimator::new("s", model, cfg);
-    let ests = (0..data.len())
-        .map(|k| {
-            let (mut t, mut u, mut y) = (
-                data.t[k],
-                data.u[k..k + 1].to_vec(),
-                data.y[2 * k..2 * k + 2].to_vec(),
-            );
-            alter(k, &mut t, &mut u, &mut y);
-            est.step(t, &u, &y, true).expect("a valid sample")
-        })
-        .collect();
-    (ests, est)
+    let (mut ests, mut errors) = (vec![], vec![]);
+    for k in 0..data.len() {
+        let (mut t, mut u, mut y) = (
+            data.t[k],
+            data.u[k..k + 1].to_vec(),
+            data.y[2 * k..2 * k + 2].to_vec(),
+        );
+        alter(k, &mut t, &mut u, &mut y);
+        let e = est.step(t, &u, &y, true).expect("a valid sample");
+        let error = est.fit_error().cloned();
+        // The estimate says the same in words.
+        assert_eq!(
+            e.fit.as_ref().and_then(|f| f.error.clone()),
+            error.as_ref().map(ToString::to_string)
+        );
+        ests.push(e);
+        errors.push(error);
+    }
+    (ests, errors, est)
 }
 
 fn params(e: &Estimate) -> Vec<f64> {
@@ -86,7 +104,7 @@ fn a_non_finite_likelihood_keeps_the_last_good_estimate() {
     // y = 1e200 is a finite number (the intake accepts it), but its squared innovation
     // overflows: the window NLL is non-finite for every candidate while the sample is in the
     // filter span (lead-in L = N plus window N = 60 samples).
-    let (ests, est) = run(EstimatorConfig::default(), |k, _, _, y| {
+    let (ests, errors, est) = run_typed(EstimatorConfig::default(), |k, _, _, y| {
         if k == 50 {
             y[0] = 1e200;
         }
@@ -94,9 +112,22 @@ fn a_non_finite_likelihood_keeps_the_last_good_estimate() {
     assert_finite(&ests);
     let good = params(&ests[49]);
     assert!(converged(&ests[49]));
-    for e in &ests[50..110] {
+    for (e, error) in ests[50..110].iter().zip(&errors[50..110]) {
         let f = e.fit.as_ref().unwrap();
         assert!(!f.converged && f.nll.is_none(), "seq {}: {f:?}", e.seq);
+        // At the start (warm from the last good estimate) or, where the search got under way
+        // and every point it tried was infeasible, at its end.
+        assert!(
+            matches!(
+                error,
+                Some(FitError::Nll {
+                    source: FilterError::NonFinite,
+                    ..
+                }) | Some(FitError::NonFiniteOptimum(_))
+            ),
+            "seq {}: {error:?}",
+            e.seq
+        );
         assert_eq!(params(e), good, "seq {}", e.seq);
     }
     assert!(
@@ -129,10 +160,13 @@ fn a_non_positive_innovation_covariance_fails_the_fits_not_the_stream() {
         ..Default::default()
     };
     let mut est = Estimator::new("s", Arc::new(model), cfg);
+    let mut errors = vec![];
     let ests: Vec<Estimate> = (0..40)
         .map(|k| {
             let y = [(0.7 * k as f64).sin()];
-            est.step(0.1 * k as f64, &[], &y, true).unwrap()
+            let e = est.step(0.1 * k as f64, &[], &y, true).unwrap();
+            errors.push(est.fit_error().cloned());
+            e
         })
         .collect();
     assert_finite(&ests);
@@ -145,16 +179,24 @@ fn a_non_positive_innovation_covariance_fails_the_fits_not_the_stream() {
         .collect();
     assert_eq!(fitted, vec![9, 19, 29, 39]);
     assert_eq!((est.failed_fits(), est.window_resets()), (4, 3));
-    for e in ests.iter().filter(|e| e.fit.is_some()) {
+    for (e, error) in ests.iter().zip(&errors).filter(|(e, _)| e.fit.is_some()) {
         let f = e.fit.as_ref().unwrap();
         assert!(!f.converged, "{f:?}");
         assert!(
-            f.error
-                .as_deref()
-                .unwrap()
-                .contains("not positive definite"),
-            "{f:?}"
+            matches!(
+                error,
+                Some(FitError::Nll {
+                    source: FilterError::NotPositiveDefinite,
+                    ..
+                })
+            ),
+            "{error:?}"
         );
+        assert!(f
+            .error
+            .as_deref()
+            .unwrap()
+            .ends_with("not positive definite"));
         assert_eq!(params(e), vec![1.0, 0.0]);
     }
 }
@@ -167,7 +209,7 @@ fn an_optimiser_running_off_to_the_edge_of_a_domain_is_refused() {
     // Which of the ruined windows' fits end at an edge and which stall is chaotic (it moves with
     // the last bit of a rounding): the test holds the invariants, not those counts (measured:
     // 101–102 of 107 refused as diverged, the rest stalled).
-    let (ests, est) = run(EstimatorConfig::default(), |k, _, _, y| {
+    let (ests, errors, est) = run_typed(EstimatorConfig::default(), |k, _, _, y| {
         if k == 50 {
             y[0] = 1e6;
         }
@@ -175,13 +217,9 @@ fn an_optimiser_running_off_to_the_edge_of_a_domain_is_refused() {
     assert_finite(&ests);
     let diverged: Vec<u64> = ests
         .iter()
-        .filter(|e| {
-            e.fit
-                .as_ref()
-                .and_then(|f| f.error.as_deref())
-                .is_some_and(|m| m.starts_with("diverged"))
-        })
-        .map(|e| e.seq)
+        .zip(&errors)
+        .filter(|(_, error)| matches!(error, Some(FitError::Diverged { .. })))
+        .map(|(e, _)| e.seq)
         .collect();
     let recovered = 50 + ests[50..].iter().position(converged).unwrap();
     // Every fit from the spike until the window has cleared it fails, most as diverged.
@@ -206,15 +244,12 @@ fn the_iteration_cap_keeps_the_last_good_estimate() {
     // One BFGS iteration from the cold start (0.3, 0.9) never meets the gradient test.
     let mut cfg = EstimatorConfig::default();
     cfg.fit.max_iters = 1;
-    let (ests, est) = run(cfg, |_, _, _, _| {});
+    let (ests, errors, est) = run_typed(cfg, |_, _, _, _| {});
     assert_finite(&ests);
-    for e in &ests[29..] {
+    for (e, error) in ests.iter().zip(&errors).skip(29) {
         let f = e.fit.as_ref().unwrap();
         assert!(!f.converged && f.iterations == 1, "{f:?}");
-        assert!(
-            f.error.as_deref().unwrap().contains("MaxItersReached"),
-            "{f:?}"
-        );
+        assert_eq!(error, &Some(FitError::IterationCap), "{f:?}");
         assert_eq!(params(e), vec![0.3, 0.9]);
     }
     assert_eq!(est.failed_fits(), 315 - 29);
@@ -257,7 +292,7 @@ fn a_huge_input_outlier_keeps_the_last_good_estimate() {
 fn a_frozen_sensor_is_not_fitted() {
     // The tacho sticks at its k = 45 reading. Once the whole window (N = 30) holds that value
     // the fits are refused as frozen and p̂ stays where the last converged fit left it.
-    let (ests, est) = run(EstimatorConfig::default(), |k, _, _, y| {
+    let (ests, errors, est) = run_typed(EstimatorConfig::default(), |k, _, _, y| {
         if k >= 45 {
             y[1] = -0.1234;
         }
@@ -265,15 +300,12 @@ fn a_frozen_sensor_is_not_fitted() {
     assert_finite(&ests);
     let frozen_from = 45 + 30 - 1;
     let kept = params(&ests[frozen_from - 1]);
-    for e in &ests[frozen_from..] {
+    for (e, error) in ests.iter().zip(&errors).skip(frozen_from) {
         let f = e.fit.as_ref().unwrap();
+        assert!(!f.converged, "{f:?}");
         assert!(
-            !f.converged
-                && f.error
-                    .as_deref()
-                    .unwrap()
-                    .contains("output tacho is constant"),
-            "{f:?}"
+            matches!(error, Some(FitError::FrozenSensor { output }) if output == "tacho"),
+            "{error:?}"
         );
         assert_eq!(params(e), kept);
     }

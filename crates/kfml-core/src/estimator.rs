@@ -26,7 +26,7 @@ use nalgebra::DVector;
 use crate::detect::{DetectConfig, Detector, FaultStatus, WindowEvidence};
 use crate::discretize::{dt_key, Discrete, Discretizer, Hold};
 use crate::filter::{self, Gaussian};
-use crate::fit::{fit_window, FitOptions, FitResult};
+use crate::fit::{fit_window, FitError, FitOptions, FitResult};
 use crate::likelihood::{Span, Trace, WindowLikelihood, WindowPrior};
 use crate::model::{Model, SystemMatrices};
 use crate::smoother;
@@ -248,6 +248,8 @@ pub struct Estimator {
     window: WindowSpan,
     trace: Trace,
     failed_fits: u64,
+    /// Why the last step's fit failed (`None` when it converged or did not run).
+    fit_error: Option<FitError>,
     /// `seq` of the first sample of the current segment (0, or the first after a reset).
     segment_start: u64,
     /// The running filter's predicted state at the segment's first sample (after a reset).
@@ -300,6 +302,7 @@ impl Estimator {
             window: WindowSpan::default(),
             trace: Trace::default(),
             failed_fits: 0,
+            fit_error: None,
             segment_start: 0,
             segment_prior: None,
             window_resets: 0,
@@ -337,6 +340,11 @@ impl Estimator {
     /// Number of fits that failed (the last good estimate was kept).
     pub fn failed_fits(&self) -> u64 {
         self.failed_fits
+    }
+    /// Why the last step's window fit failed: `None` when it converged, was skipped or there
+    /// was none (its text is that estimate's `fit.error`).
+    pub fn fit_error(&self) -> Option<&FitError> {
+        self.fit_error.as_ref()
     }
     /// Number of window resets: time gaps longer than `max_gap`, and restarts of the running
     /// filter from the model's (x0, P0) after its prediction became non-finite or it could not
@@ -400,6 +408,7 @@ impl Estimator {
         self.seq += 1;
 
         let full = seq + 1 >= self.segment_start + n_win as u64;
+        self.fit_error = None;
         let mut fit_info = None;
         let mut window_state: Option<(Gaussian, Option<Smoothed>)> = None;
         if full && fit {
@@ -407,10 +416,10 @@ impl Estimator {
             if result.converged {
                 if let Some(name) = self.at_domain_edge(&result.p) {
                     result.converged = false;
-                    result.error = Some(format!(
-                        "diverged: {name} reached the edge of its domain ({:?})",
-                        result.p
-                    ));
+                    result.error = Some(FitError::Diverged {
+                        parameter: name.to_string(),
+                        p: result.p.clone(),
+                    });
                 }
             }
             // Only a converged fit replaces the estimate; otherwise the last good one stays.
@@ -449,9 +458,10 @@ impl Estimator {
                 evaluations: result.evaluations,
                 converged: result.converged,
                 micros: result.micros,
-                error: result.error,
+                error: result.error.as_ref().map(ToString::to_string),
                 skipped: false,
             });
+            self.fit_error = result.error;
         } else if full {
             fit_info = Some(FitInfo {
                 nll: None,
@@ -635,9 +645,9 @@ impl Estimator {
                 micros: 0,
                 std: vec![None; k],
                 inv_hessian_z: None,
-                error: Some(format!(
-                    "output {name} is constant over the window (frozen sensor): not fitted"
-                )),
+                error: Some(FitError::FrozenSensor {
+                    output: name.to_string(),
+                }),
             };
         }
         let w = &self.window;
@@ -889,7 +899,13 @@ mod tests {
             .step(data.t[40], &data.u[40..41], &data.y[80..82], true)
             .unwrap();
         let fit = e.fit.unwrap();
-        assert!(!fit.converged && fit.error.is_some(), "{fit:?}");
+        assert!(!fit.converged, "{fit:?}");
+        assert_eq!(est.fit_error(), Some(&FitError::IterationCap));
+        // The estimate's text, as before the failures were typed.
+        assert_eq!(
+            fit.error.as_deref(),
+            Some("BFGS stopped without converging: Terminated(MaxItersReached)")
+        );
         assert_eq!(
             e.parameters.values().copied().collect::<Vec<_>>(),
             vec![0.3, 0.9]

@@ -25,6 +25,7 @@ use argmin::core::{
 use argmin::solver::linesearch::MoreThuenteLineSearch;
 use nalgebra::DMatrix;
 
+use crate::filter::FilterError;
 use crate::likelihood::{Span, WindowLikelihood, WindowPrior};
 use crate::model::{Domain, Model};
 
@@ -69,7 +70,83 @@ pub struct FitResult {
     /// Inverse Hessian in z at p̂, to warm-start the next fit.
     pub inv_hessian_z: Option<Vec<Vec<f64>>>,
     /// Why the fit failed, when it did.
-    pub error: Option<String>,
+    pub error: Option<FitError>,
+}
+
+/// The line search's exit reason when it could not lower the NLL.
+const STALLED: &str = "line search made no progress";
+
+/// Why a window fit failed or did not converge; the estimate is then not replaced. Its text is
+/// what an estimate's `fit.error` says.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitError {
+    /// The filter failed at a point the fit had to evaluate (the start, or the optimum for its
+    /// standard errors): S not positive definite, or a non-finite value.
+    #[error("NLL at p = {p:?}: {source}")]
+    Nll {
+        /// The parameter point, natural coordinates.
+        p: Vec<f64>,
+        /// What the filter reported.
+        source: FilterError,
+    },
+    /// The sensitivity pass for the first step's Fisher information did not produce it.
+    #[error("the Fisher information was not computed")]
+    NoFisher,
+    /// argmin's executor returned an error.
+    #[error("optimiser failed: {0}")]
+    Optimiser(String),
+    /// The optimiser ended without a finite estimate.
+    #[error("optimiser returned no finite estimate ({0:?})")]
+    NoFiniteEstimate(TerminationStatus),
+    /// The optimiser ended where the NLL is not finite (every point it tried was infeasible).
+    #[error("non-finite NLL at the optimum ({0:?})")]
+    NonFiniteOptimum(TerminationStatus),
+    /// BFGS reached [`FitOptions::max_iters`] before its convergence test.
+    #[error(
+        "BFGS stopped without converging: {:?}",
+        TerminationStatus::Terminated(TerminationReason::MaxItersReached)
+    )]
+    IterationCap,
+    /// The line search could not lower the NLL while the gradient was still above its noise
+    /// level.
+    #[error(
+        "BFGS stopped without converging: {:?}",
+        TerminationStatus::Terminated(TerminationReason::SolverExit(STALLED.into()))
+    )]
+    Stalled,
+    /// BFGS ended for another reason without meeting its convergence test.
+    #[error("BFGS stopped without converging: {0:?}")]
+    NotConverged(TerminationStatus),
+    /// The fit "converged" at the edge of a parameter's domain (z → ±∞; set by the estimator).
+    #[error("diverged: {parameter} reached the edge of its domain ({p:?})")]
+    Diverged {
+        /// The first parameter at its domain's edge.
+        parameter: String,
+        /// Where the optimiser ended, natural coordinates.
+        p: Vec<f64>,
+    },
+    /// An output is constant over the window (a frozen sensor): not fitted (set by the
+    /// estimator).
+    #[error("output {output} is constant over the window (frozen sensor): not fitted")]
+    FrozenSensor {
+        /// The output's name.
+        output: String,
+    },
+}
+
+impl FitError {
+    /// The failure of a BFGS run that ended with `status` other than converged.
+    fn not_converged(status: TerminationStatus) -> FitError {
+        match &status {
+            TerminationStatus::Terminated(TerminationReason::MaxItersReached) => {
+                FitError::IterationCap
+            }
+            TerminationStatus::Terminated(TerminationReason::SolverExit(why)) if why == STALLED => {
+                FitError::Stalled
+            }
+            _ => FitError::NotConverged(status),
+        }
+    }
 }
 
 /// One exact evaluation at z: the NLL, its z-gradient and, when it was asked for, the Fisher
@@ -110,13 +187,14 @@ impl Problem<'_> {
             .collect()
     }
 
-    fn nll_z(&self, z: &[f64]) -> Result<f64, ArgminError> {
+    fn nll_z(&self, z: &[f64]) -> Result<f64, FitError> {
         self.evaluations.set(self.evaluations.get() + 1);
         let p = self.params_of(z);
-        self.lik
+        let f = self
+            .lik
             .borrow_mut()
-            .nll(self.model, &p, self.prior, self.span, None)
-            .map_err(|e| ArgminError::msg(format!("NLL at p = {p:?}: {e}")))
+            .nll(self.model, &p, self.prior, self.span, None);
+        f.map_err(|source| FitError::Nll { p, source })
     }
 
     /// The NLL as the line search sees it: an infeasible point (the filter failed there) is a
@@ -136,7 +214,7 @@ impl Problem<'_> {
 
     /// NLL and its z-gradient in one sensitivity pass (exact models only), cached; with the
     /// Fisher information too while [`Problem::want_fisher`] is set.
-    fn value_grad_z(&self, z: &[f64]) -> Result<(f64, Vec<f64>), ArgminError> {
+    fn value_grad_z(&self, z: &[f64]) -> Result<(f64, Vec<f64>), FitError> {
         if let Some(e) = self.last.borrow().as_ref() {
             if e.z.as_slice() == z && (e.fisher.is_some() || !self.want_fisher.get()) {
                 return Ok((e.nll, e.grad.clone()));
@@ -147,11 +225,15 @@ impl Problem<'_> {
         let p = self.params_of(z);
         let mut g = vec![0.0; k];
         let mut info = self.want_fisher.get().then(|| DMatrix::zeros(k, k));
-        let f = self
-            .lik
-            .borrow_mut()
-            .nll_grad(self.model, &p, self.prior, self.span, &mut g, info.as_mut())
-            .map_err(|e| ArgminError::msg(format!("NLL at p = {p:?}: {e}")))?;
+        let f = self.lik.borrow_mut().nll_grad(
+            self.model,
+            &p,
+            self.prior,
+            self.span,
+            &mut g,
+            info.as_mut(),
+        );
+        let f = f.map_err(|source| FitError::Nll { p, source })?;
         // Chain rule to the unconstrained coordinates: ∂f/∂zᵢ = ∂f/∂pᵢ · dpᵢ/dzᵢ, and
         // F_z = J F_p J with J = diag(dp/dz).
         let jac = |i: usize| self.domains[i].dp_dz(z[i]);
@@ -175,7 +257,7 @@ impl Problem<'_> {
         (e.z.as_slice() == z).then(|| e.fisher.clone()).flatten()
     }
 
-    fn grad_z(&self, z: &[f64]) -> Result<Vec<f64>, ArgminError> {
+    fn grad_z(&self, z: &[f64]) -> Result<Vec<f64>, FitError> {
         if self.exact {
             return self.value_grad_z(z).map(|(_, g)| g);
         }
@@ -195,18 +277,17 @@ impl Problem<'_> {
 
     /// The window's Fisher information in z, J F J with J = dp/dz (exact models only): an
     /// approximation of the Hessian from one sensitivity pass, to start BFGS on a cold window.
-    fn fisher_z(&self, z: &[f64]) -> Result<DMatrix<f64>, ArgminError> {
+    fn fisher_z(&self, z: &[f64]) -> Result<DMatrix<f64>, FitError> {
         let asked = self.want_fisher.replace(true);
         let pass = self.value_grad_z(z);
         self.want_fisher.set(asked);
         pass?;
-        self.cached_fisher_z(z)
-            .ok_or_else(|| ArgminError::msg("the Fisher information was not computed"))
+        self.cached_fisher_z(z).ok_or(FitError::NoFisher)
     }
 
     /// Hessian in z by differences (f0 = NLL at z): of the exact gradient where there is one,
     /// else central second differences of the NLL.
-    fn hessian_z(&self, z: &[f64], f0: f64) -> Result<DMatrix<f64>, ArgminError> {
+    fn hessian_z(&self, z: &[f64], f0: f64) -> Result<DMatrix<f64>, FitError> {
         let k = z.len();
         if self.exact {
             // Forward differences of the exact gradient (k passes; the gradient at z is the
@@ -487,9 +568,7 @@ impl<'a> Solver<Problem<'a>, BfgsState> for SafeBfgs {
             return if g < 1e3 * self.tol_grad {
                 TerminationStatus::Terminated(TerminationReason::SolverConverged)
             } else {
-                TerminationStatus::Terminated(TerminationReason::SolverExit(
-                    "line search made no progress".into(),
-                ))
+                TerminationStatus::Terminated(TerminationReason::SolverExit(STALLED.into()))
             };
         }
         TerminationStatus::NotTerminated
@@ -608,7 +687,7 @@ pub fn fit_window(
         last: &last,
         want_fisher: &want_fisher,
     };
-    let fail = |problem: &Problem, msg: String| FitResult {
+    let fail = |problem: &Problem, error: FitError| FitResult {
         p: start.to_vec(),
         nll: f64::NAN,
         iterations: 0,
@@ -617,7 +696,7 @@ pub fn fit_window(
         micros: started.elapsed().as_micros() as u64,
         std: vec![None; k],
         inv_hessian_z: None,
-        error: Some(msg),
+        error: Some(error),
     };
 
     // Initial inverse Hessian: the previous window's, else the inverse of a difference Hessian
@@ -628,7 +707,7 @@ pub fn fit_window(
         _ => {
             let f0 = match problem.nll_z(&z0) {
                 Ok(f) => f,
-                Err(e) => return fail(&problem, e.to_string()),
+                Err(e) => return fail(&problem, e),
             };
             let hz = problem
                 .hessian_z(&z0, f0)
@@ -641,7 +720,7 @@ pub fn fit_window(
             };
             let hz = match hz {
                 Ok(h) => h,
-                Err(e) => return fail(&problem, e.to_string()),
+                Err(e) => return fail(&problem, e),
             };
             spd_inverse_rows(&hz).unwrap_or_else(|| scaled_identity(k, 1e-3))
         }
@@ -665,7 +744,7 @@ pub fn fit_window(
         .run();
     let mut res = match run {
         Ok(r) => r,
-        Err(e) => return fail(&problem, format!("optimiser failed: {e}")),
+        Err(e) => return fail(&problem, FitError::Optimiser(e.to_string())),
     };
     let state = &mut res.state;
     let iterations = state.get_iter();
@@ -677,16 +756,10 @@ pub fn fit_window(
     let z_hat = state.take_best_param().or_else(|| state.take_param());
     let nll = state.get_best_cost();
     let Some(z_hat) = z_hat.filter(|z| z.iter().all(|v| v.is_finite())) else {
-        return fail(
-            &problem,
-            format!("optimiser returned no finite estimate ({reason:?})"),
-        );
+        return fail(&problem, FitError::NoFiniteEstimate(reason));
     };
     if !(nll < INFEASIBLE) {
-        return fail(
-            &problem,
-            format!("non-finite NLL at the optimum ({reason:?})"),
-        );
+        return fail(&problem, FitError::NonFiniteOptimum(reason));
     }
     let (mut z_hat, mut nll) = (z_hat, nll);
     // The gradient first: at ẑ it is the optimiser's last evaluation, still cached (after the
@@ -705,7 +778,7 @@ pub fn fit_window(
         _ => (vec![None; k], None),
     };
     let p = problem.params_of(&z_hat);
-    let error = (!converged).then(|| format!("BFGS stopped without converging: {reason:?}"));
+    let error = (!converged).then(|| FitError::not_converged(reason));
     FitResult {
         p,
         nll,
