@@ -1,7 +1,7 @@
 //! The `kfml` command: thin over the library (parse, load, run, map errors to exit codes).
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
 
@@ -12,6 +12,8 @@ use kfml::cli::{init_logging, EstimatorArgs, LogFormat};
 use kfml::config::{ServeArgs, ServeConfig};
 use kfml::demo::DemoArgs;
 use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_core::monitor::Monitor;
+use kfml_core::sink::{JsonLines, OutputSink};
 use kfml_io::files::{load_data, load_model, load_scenario};
 
 /// mimalloc instead of the system allocator: a fit allocates ≈ 200 small blocks (the
@@ -46,6 +48,10 @@ enum Command {
         stream: String,
         #[command(flatten)]
         estimator: EstimatorArgs,
+        /// Also write the fault events (the payloads of <prefix>/<stream>/fault), one JSON
+        /// object per line, to this file.
+        #[arg(long, value_name = "FILE")]
+        faults: Option<PathBuf>,
         /// The data CSV (t, inputs, outputs as named in the model).
         data: PathBuf,
     },
@@ -135,12 +141,13 @@ fn run(cli: Cli) -> Result<(), Failure> {
             model,
             stream,
             estimator,
+            faults,
             data,
         } => {
             let model = usage(load_model(&model))?;
             let data = usage(load_data(&data, &model))?;
             let cfg = estimator.apply(EstimatorConfig::default());
-            Ok(fit(&stream, model, cfg, &data)?)
+            Ok(fit(&stream, model, cfg, &data, faults.as_deref())?)
         }
         Command::Simulate {
             scenario,
@@ -178,23 +185,44 @@ fn run(cli: Cli) -> Result<(), Failure> {
     }
 }
 
+/// Runs the estimator over `data`: the estimates as JSON lines on stdout, the fault events to
+/// the file `faults` when given.
 fn fit(
     stream: &str,
     model: Arc<kfml_core::model::Model>,
     cfg: EstimatorConfig,
     data: &kfml_core::data::DataSet,
+    faults: Option<&Path>,
 ) -> Result<()> {
-    let mut est = Estimator::new(stream, model, cfg);
+    let mut monitor = Monitor::new(Estimator::new(stream, model, cfg));
+    // Without a file the events go to io::sink(), which never fails: the name is never shown.
+    let fault_name = faults.map(|p| p.display().to_string()).unwrap_or_default();
+    let fault_out: Box<dyn Write> = match faults {
+        Some(path) => Box::new(std::io::BufWriter::new(
+            std::fs::File::create(path).with_context(|| format!("cannot create {fault_name}"))?,
+        )),
+        None => Box::new(std::io::sink()),
+    };
     let stdout = std::io::stdout();
-    let mut out = std::io::BufWriter::new(stdout.lock());
+    let mut out = JsonLines::new(std::io::BufWriter::new(stdout.lock()), fault_out);
     for k in 0..data.len() {
-        let e = est
-            .step_data(data, k, true)
+        let o = monitor
+            .step_data(data, k)
             .with_context(|| format!("sample {k} (t = {})", data.t[k]))?;
-        serde_json::to_writer(&mut out, &e)?;
-        out.write_all(b"\n")?;
+        out.estimate(&o.estimate)
+            .context("cannot write the estimates to stdout")?;
+        if let Some(event) = &o.fault {
+            out.fault(event)
+                .with_context(|| format!("cannot write {fault_name}"))?;
+        }
     }
-    out.flush()?;
+    let (mut estimates, mut fault_out) = out.into_inner();
+    estimates
+        .flush()
+        .context("cannot write the estimates to stdout")?;
+    fault_out
+        .flush()
+        .with_context(|| format!("cannot write {fault_name}"))?;
     Ok(())
 }
 

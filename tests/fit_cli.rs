@@ -3,9 +3,21 @@
 
 use std::process::Command;
 
-use kfml_core::wire::Estimate;
+use kfml_core::wire::{Estimate, FaultEvent};
 
 fn fit(data: &str, window: &str, extra: &[&str]) -> Vec<Estimate> {
+    parse_lines(&fit_stdout(data, window, extra))
+}
+
+/// One JSON value per line.
+fn parse_lines<T: serde::de::DeserializeOwned>(text: &str) -> Vec<T> {
+    text.lines()
+        .map(|l| serde_json::from_str(l).expect("each line is one JSON object"))
+        .collect()
+}
+
+/// The stdout of `kfml fit`, the fits' wall times blanked.
+fn fit_stdout(data: &str, window: &str, extra: &[&str]) -> String {
     let out = Command::new(env!("CARGO_BIN_EXE_kfml"))
         .args([
             "fit",
@@ -23,11 +35,17 @@ fn fit(data: &str, window: &str, extra: &[&str]) -> Vec<Estimate> {
         "kfml fit failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("each line is one estimate"))
-        .collect()
+    let text = String::from_utf8(out.stdout).unwrap();
+    let mut blanked = String::with_capacity(text.len());
+    let mut rest = text.as_str();
+    while let Some(i) = rest.find("\"micros\":") {
+        let (head, tail) = rest.split_at(i + "\"micros\":".len());
+        blanked.push_str(head);
+        blanked.push('0');
+        rest = tail.trim_start_matches(|c: char| c.is_ascii_digit());
+    }
+    blanked.push_str(rest);
+    blanked
 }
 
 fn peer_rows(path: &str) -> Vec<(f64, f64)> {
@@ -113,6 +131,67 @@ fn estimates_follow_the_wire_schema() {
     assert_eq!(raw["window"]["len"], 30);
     assert!((raw["window"]["t_start"].as_f64().unwrap() - 7.1).abs() < 1e-9);
     assert!(serde_json::to_value(&ests[0]).unwrap()["fit"].is_null());
+}
+
+#[test]
+fn fault_events_are_written_offline_as_the_daemon_publishes_them() {
+    // Case a: θ 1 → 1.5 and σ 1 → 10 at t = 10 s; the default decision (lrt) names σ first
+    // (at 10.1 s) and θ with it once the window has seen enough of the fault (10.9 s).
+    let data = "tests/data/case_a_seed1.data.csv";
+    let path = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("fit-faults.jsonl");
+    let _ = std::fs::remove_file(&path);
+    let with = fit_stdout(data, "30", &["--faults", path.to_str().unwrap()]);
+    assert_eq!(
+        with,
+        fit_stdout(data, "30", &[]),
+        "--faults leaves stdout as it was"
+    );
+    let ests: Vec<Estimate> = parse_lines(&with);
+    let events: Vec<FaultEvent> = parse_lines(&std::fs::read_to_string(&path).unwrap());
+    let first = events.first().expect("a fault event");
+    assert!(first.active && (10.0..11.0).contains(&first.t), "{first:?}");
+    let both = events
+        .iter()
+        .find(|e| e.parameters.contains_key("theta") && e.parameters.contains_key("sigma"))
+        .expect("an event naming theta and sigma");
+    assert!((10.0..12.5).contains(&both.t), "{both:?}");
+    assert!(both.parameters["theta"].deviation > 0.1, "{both:?}");
+    assert!(both.parameters["sigma"].deviation > 2.0, "{both:?}");
+    // Each event is a change of the estimates' decision, at its estimate, with its numbers.
+    let mut decision = (false, vec![]);
+    let mut seen = 0;
+    for e in &ests {
+        let now = (e.fault.active, e.fault.parameters.clone());
+        if now != decision {
+            let ev = &events[seen];
+            seen += 1;
+            assert_eq!(
+                (ev.stream.as_str(), ev.t, ev.active),
+                ("robot", e.t, e.fault.active)
+            );
+            let named: Vec<&String> = ev.parameters.keys().collect();
+            assert_eq!(named, e.fault.parameters.iter().collect::<Vec<_>>());
+            for (name, d) in &ev.parameters {
+                assert_eq!((d.estimate, d.nominal), (e.parameters[name], 1.0));
+                assert_eq!(d.deviation, d.estimate - 1.0);
+            }
+            decision = now;
+        }
+    }
+    assert_eq!(seen, events.len());
+}
+
+#[test]
+fn an_unwritable_fault_file_exits_with_1_and_names_it() {
+    let out = Command::new(env!("CARGO_BIN_EXE_kfml"))
+        .args(["fit", "--model", "config/models/robot-joint.json"])
+        .args(["--faults", "no-such-dir/faults.jsonl"])
+        .arg("tests/data/case_a_seed1.data.csv")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no-such-dir/faults.jsonl"), "{err}");
 }
 
 #[test]

@@ -548,9 +548,7 @@ impl Receiver {
             } else {
                 // No worker owns the stream (only this thread starts one): reset it here.
                 drop(w);
-                let mut e = lock(&s.shared.engine);
-                e.seq_base += e.estimator.accepted();
-                e.estimator = fresh;
+                lock(&s.shared.engine).monitor.restart(fresh);
             }
         }
         let mut st = lock(&s.shared.stats);

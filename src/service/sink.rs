@@ -1,8 +1,8 @@
 //! Where a stream's estimates and fault events go: Zenoh in production, memory in tests.
 //!
-//! The fit worker threads push into a [`StreamSink`], one stream at a time, in
-//! `seq` order; a sink may block (Zenoh's `CongestionControl::Block` does when the link is
-//! full) but must not drop anything silently: an error is returned, counted and logged.
+//! The fit worker threads push into a [`StreamSink`] (the core's [`OutputSink`]), one stream at
+//! a time, in `seq` order; a sink may block (Zenoh's `CongestionControl::Block` does when the
+//! link is full) but must not drop anything silently: an error is returned, counted and logged.
 
 use std::sync::{Arc, Mutex};
 
@@ -12,6 +12,7 @@ use zenoh::key_expr::KeyExpr;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
+use kfml_core::sink::OutputSink;
 use kfml_core::wire::{Estimate, FaultEvent};
 
 /// Opens the outputs of a stream (called once per stream, from a worker thread).
@@ -20,13 +21,11 @@ pub trait Sink: Send + Sync + 'static {
     fn open(&self, stream: &str) -> Result<Box<dyn StreamSink>>;
 }
 
-/// The outputs of one stream.
-pub trait StreamSink: Send {
-    /// Publishes one estimate.
-    fn estimate(&mut self, estimate: &Estimate) -> Result<()>;
-    /// Publishes a change of the fault decision.
-    fn fault(&mut self, event: &FaultEvent) -> Result<()>;
-}
+/// The outputs of one stream: an [`OutputSink`] whose errors are [`anyhow::Error`]s, movable
+/// to whichever worker thread runs the stream.
+pub trait StreamSink: OutputSink<Error = anyhow::Error> + Send {}
+
+impl<T: OutputSink<Error = anyhow::Error> + Send> StreamSink for T {}
 
 /// Publishes on `<prefix>/<stream>/estimate` and `<prefix>/<stream>/fault`, JSON,
 /// `CongestionControl::Block`.
@@ -91,7 +90,9 @@ impl ZenohStreamSink {
     }
 }
 
-impl StreamSink for ZenohStreamSink {
+impl OutputSink for ZenohStreamSink {
+    type Error = anyhow::Error;
+
     fn estimate(&mut self, estimate: &Estimate) -> Result<()> {
         // The same serialisation as `kfml fit` prints.
         let mut json = Vec::with_capacity(self.estimate_len + self.estimate_len / 8 + 64);
@@ -128,7 +129,9 @@ impl Sink for MemorySink {
     }
 }
 
-impl StreamSink for MemorySink {
+impl OutputSink for MemorySink {
+    type Error = anyhow::Error;
+
     fn estimate(&mut self, estimate: &Estimate) -> Result<()> {
         let mut r = self.recorded.lock().unwrap_or_else(|p| p.into_inner());
         r.estimates.push(estimate.clone());

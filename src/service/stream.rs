@@ -6,13 +6,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use indexmap::IndexMap;
 use serde::{Deserialize, Serialize};
 use tracing::{error, warn};
 
 use kfml_core::estimator::{Estimator, SampleError};
 use kfml_core::model::Model;
-use kfml_core::wire::{Estimate, FaultEvent, ParameterDeviation};
+use kfml_core::monitor::Monitor;
+use kfml_core::wire::Estimate;
 
 use super::intake::Reason;
 use super::pairing::Ready;
@@ -196,13 +196,10 @@ pub(crate) struct WorkQueue {
 
 /// What only the worker running the stream touches.
 pub(crate) struct Engine {
-    pub estimator: Estimator,
+    /// The estimator, with the stream's `seq` across resets and its last fault decision.
+    pub monitor: Monitor,
     pub sink: Option<Box<dyn StreamSink>>,
-    /// The last fault decision published or started from: (active, deviating parameters).
-    pub fault: (bool, Vec<String>),
     pub last_publish_error: Option<Instant>,
-    /// Added to the estimator's `seq`: the measurements of the stream before its last reset.
-    pub seq_base: u64,
 }
 
 /// A stream, shared by the receiver, the workers and the status queryable.
@@ -227,11 +224,9 @@ impl StreamShared {
             window: estimator.config().window,
             work: Mutex::new(WorkQueue::default()),
             engine: Mutex::new(Engine {
-                estimator,
+                monitor: Monitor::new(estimator),
                 sink: None,
-                fault: (false, vec![]),
                 last_publish_error: None,
-                seq_base: 0,
             }),
             stats: Mutex::new(Stats::default()),
         }
@@ -298,18 +293,17 @@ impl StreamShared {
             let (job, queued) = match job {
                 Job::Sample(job, queued) => (job, queued),
                 Job::Reset(fresh) => {
-                    engine.seq_base += engine.estimator.accepted();
-                    engine.estimator = *fresh;
+                    engine.monitor.restart(*fresh);
                     continue;
                 }
             };
             done += 1;
             let fit = Some(i) == newest || queued.elapsed() < self.catch_up;
-            let failed_before = engine.estimator.failed_fits();
-            let resets_before = engine.estimator.window_resets();
-            let result = engine.estimator.step(job.t, &job.u, &job.y, fit);
-            let mut estimate = match result {
-                Ok(e) => e,
+            let failed_before = engine.monitor.estimator().failed_fits();
+            let resets_before = engine.monitor.estimator().window_resets();
+            let result = engine.monitor.step(job.t, &job.u, &job.y, fit, job.held);
+            let (estimate, fault_event) = match result {
+                Ok(out) => (out.estimate, out.fault),
                 Err(e) => {
                     // The receiver checks with the estimator's own rules, so this is a bug.
                     error!(stream = %self.name, t = job.t, "estimator refused a checked sample: {e}");
@@ -319,9 +313,6 @@ impl StreamShared {
                     continue;
                 }
             };
-            estimate.seq += engine.seq_base;
-            estimate.input_held = job.held;
-            let fault_event = self.fault_change(engine, &estimate);
             let mut errors = 0;
             if let Some(out) = engine.sink.as_mut() {
                 if let Err(e) = out.estimate(&estimate) {
@@ -351,50 +342,13 @@ impl StreamShared {
                     s.fit_micros += f.micros;
                 }
             }
-            s.failed_fits += engine.estimator.failed_fits() - failed_before;
-            s.window_resets += engine.estimator.window_resets() - resets_before;
+            let estimator = engine.monitor.estimator();
+            s.failed_fits += estimator.failed_fits() - failed_before;
+            s.window_resets += estimator.window_resets() - resets_before;
             s.fault_events += fault_event.is_some() as u64;
             s.last_estimate = Some(estimate);
         }
         done
-    }
-
-    /// The fault event to publish, when the decision (active, or the deviating set) changed.
-    fn fault_change(&self, engine: &mut Engine, e: &Estimate) -> Option<FaultEvent> {
-        let now = (e.fault.active, e.fault.parameters.clone());
-        if now == engine.fault {
-            return None;
-        }
-        engine.fault = now;
-        let params = &self.model.parameters;
-        let parameters: IndexMap<String, ParameterDeviation> = e
-            .fault
-            .parameters
-            .iter()
-            .filter_map(|name| {
-                let p = params.iter().find(|p| &p.name == name)?;
-                let estimate = *e.parameters.get(name)?;
-                let deviation = if p.nominal != 0.0 {
-                    (estimate - p.nominal) / p.nominal.abs()
-                } else {
-                    estimate - p.nominal
-                };
-                Some((
-                    name.clone(),
-                    ParameterDeviation {
-                        estimate,
-                        nominal: p.nominal,
-                        deviation,
-                    },
-                ))
-            })
-            .collect();
-        Some(FaultEvent {
-            stream: self.name.clone(),
-            t: e.t,
-            active: e.fault.active,
-            parameters,
-        })
     }
 }
 

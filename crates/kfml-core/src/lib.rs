@@ -23,6 +23,8 @@
 //! - [`smoother`]: the RTS smoother over the window;
 //! - [`detect`]: the fault decision (the paper's threshold rule, Wald, likelihood ratio);
 //! - [`estimator`]: one stream — window, running filter, window prior, warm start → [`wire::Estimate`];
+//! - [`monitor`]: the stream's outputs as values — estimates with their `seq` and fault events;
+//! - [`sink`]: where outputs go — the [`sink::OutputSink`] trait and the JSON-lines writer;
 //! - [`sim`]: the simulator of the model class and scenario files;
 //! - [`data`], [`wire`]: CSV data and the JSON payloads of the wire contract.
 //!
@@ -65,7 +67,9 @@ pub mod kernel;
 pub mod keys;
 pub mod likelihood;
 pub mod model;
+pub mod monitor;
 pub mod sim;
+pub mod sink;
 pub mod smoother;
 pub mod wire;
 

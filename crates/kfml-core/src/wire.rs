@@ -92,7 +92,8 @@ pub struct WindowInfo {
     pub t_start: f64,
 }
 
-/// A fault event, published on `<prefix>/<stream>/fault` when the decision changes.
+/// A fault event, published on `<prefix>/<stream>/fault` when the decision changes (made by
+/// [`crate::monitor::Monitor`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FaultEvent {
     /// The stream id.

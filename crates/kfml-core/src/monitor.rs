@@ -1,0 +1,224 @@
+//! One stream's outputs as values: its estimator wrapped with the stream's `seq` numbering
+//! (continued across restarts) and the fault decision last reported, so that each accepted
+//! measurement gives its [`Estimate`] and, when the decision changed, the [`FaultEvent`] — the
+//! payloads of `<prefix>/<stream>/estimate` and `<prefix>/<stream>/fault` and of `kfml fit`.
+
+use indexmap::IndexMap;
+
+use crate::data::DataSet;
+use crate::estimator::{Estimator, SampleError};
+use crate::model::Model;
+use crate::wire::{Estimate, FaultEvent, ParameterDeviation};
+
+/// What one accepted measurement gives.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Output {
+    /// Its estimate, with the stream's `seq` and `input_held` set.
+    pub estimate: Estimate,
+    /// The fault event, when the decision (active, or the deviating set) changed with it.
+    pub fault: Option<FaultEvent>,
+}
+
+/// One stream: its [`Estimator`], the `seq` of its measurements before the estimator's last
+/// restart, and the fault decision last reported (a fault event marks a change from it).
+#[derive(Debug, Clone)]
+pub struct Monitor {
+    estimator: Estimator,
+    /// Accepted measurements of the stream before the current estimator: added to its `seq`.
+    seq_base: u64,
+    /// The last reported decision: (active, deviating parameters); none active at the start.
+    decision: (bool, Vec<String>),
+}
+
+impl Monitor {
+    /// A new stream monitored by `estimator`.
+    pub fn new(estimator: Estimator) -> Monitor {
+        Monitor {
+            estimator,
+            seq_base: 0,
+            decision: (false, vec![]),
+        }
+    }
+
+    /// The current estimator.
+    pub fn estimator(&self) -> &Estimator {
+        &self.estimator
+    }
+
+    /// Number of accepted measurements of the stream, over every restart (the next `seq`).
+    pub fn accepted(&self) -> u64 {
+        self.seq_base + self.estimator.accepted()
+    }
+
+    /// Starts the stream over with `fresh` (e.g. its clock went back): `seq` continues, and the
+    /// next fault event is a change from the decision last reported.
+    pub fn restart(&mut self, fresh: Estimator) {
+        self.seq_base = self.accepted();
+        self.estimator = fresh;
+    }
+
+    /// Takes one measurement (see [`Estimator::step`]); `input_held` says that no fresh input
+    /// came with it (the last one was held). A rejected sample changes nothing.
+    pub fn step(
+        &mut self,
+        t: f64,
+        u: &[f64],
+        y: &[f64],
+        fit: bool,
+        input_held: bool,
+    ) -> Result<Output, SampleError> {
+        let mut estimate = self.estimator.step(t, u, y, fit)?;
+        estimate.seq += self.seq_base;
+        estimate.input_held = input_held;
+        let fault = self.fault_change(&estimate);
+        Ok(Output { estimate, fault })
+    }
+
+    /// [`Monitor::step`] on sample `k` of a data set (its input is fresh), fitted.
+    pub fn step_data(&mut self, data: &DataSet, k: usize) -> Result<Output, SampleError> {
+        let (m, r) = (self.estimator.model().m(), self.estimator.model().r());
+        self.step(
+            data.t[k],
+            &data.u[k * m..(k + 1) * m],
+            &data.y[k * r..(k + 1) * r],
+            true,
+            false,
+        )
+    }
+
+    /// The fault event of `e`, when its decision differs from the one last reported.
+    fn fault_change(&mut self, e: &Estimate) -> Option<FaultEvent> {
+        let (active, parameters) = &self.decision;
+        if *active == e.fault.active && *parameters == e.fault.parameters {
+            return None;
+        }
+        self.decision = (e.fault.active, e.fault.parameters.clone());
+        Some(fault_event(self.estimator.model(), e))
+    }
+}
+
+/// The fault event of estimate `e` of `model`: its decision, with each deviating parameter's
+/// estimate, nominal value and relative deviation (p̂ − nominal) / |nominal| (p̂ − nominal where
+/// the nominal value is 0).
+pub fn fault_event(model: &Model, e: &Estimate) -> FaultEvent {
+    let parameters: IndexMap<String, ParameterDeviation> = e
+        .fault
+        .parameters
+        .iter()
+        .filter_map(|name| {
+            let p = model.parameters.iter().find(|p| &p.name == name)?;
+            let estimate = *e.parameters.get(name)?;
+            let deviation = if p.nominal != 0.0 {
+                (estimate - p.nominal) / p.nominal.abs()
+            } else {
+                estimate - p.nominal
+            };
+            Some((
+                name.clone(),
+                ParameterDeviation {
+                    estimate,
+                    nominal: p.nominal,
+                    deviation,
+                },
+            ))
+        })
+        .collect();
+    FaultEvent {
+        stream: e.stream.clone(),
+        t: e.t,
+        active: e.fault.active,
+        parameters,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::estimator::EstimatorConfig;
+    use crate::testdata::{case_data, robot};
+
+    fn monitor() -> Monitor {
+        Monitor::new(Estimator::new(
+            "robot",
+            Arc::new(robot()),
+            EstimatorConfig::default(),
+        ))
+    }
+
+    #[test]
+    fn a_fault_event_marks_each_change_of_the_decision() {
+        // Case a: θ 1 → 1.5 and σ 1 → 10 at t = 10 s.
+        let data = case_data("a");
+        let mut m = monitor();
+        let outs: Vec<Output> = (0..data.len())
+            .map(|k| m.step_data(&data, k).unwrap())
+            .collect();
+        let mut decision = (false, vec![]);
+        for (k, o) in outs.iter().enumerate() {
+            let e = &o.estimate;
+            assert_eq!((e.seq, e.input_held), (k as u64, false));
+            let now = (e.fault.active, e.fault.parameters.clone());
+            assert_eq!(o.fault.is_some(), now != decision, "k = {k}");
+            decision = now;
+            if let Some(ev) = &o.fault {
+                assert_eq!(
+                    (ev.stream.as_str(), ev.t, ev.active),
+                    ("robot", e.t, e.fault.active)
+                );
+                let named: Vec<&String> = ev.parameters.keys().collect();
+                assert_eq!(named, e.fault.parameters.iter().collect::<Vec<_>>());
+                for (name, d) in &ev.parameters {
+                    assert_eq!((d.estimate, d.nominal), (e.parameters[name], 1.0));
+                    assert_eq!(d.deviation, d.estimate - 1.0);
+                }
+            }
+        }
+        // σ is named first (10.1 s), θ once the window has seen enough of the fault.
+        let events: Vec<&FaultEvent> = outs.iter().filter_map(|o| o.fault.as_ref()).collect();
+        let first = events.first().expect("a fault event");
+        assert!(first.active && (10.0..11.0).contains(&first.t), "{first:?}");
+        let theta = events.iter().find(|ev| ev.parameters.contains_key("theta"));
+        assert!(
+            theta.is_some_and(|ev| (10.0..12.5).contains(&ev.t)),
+            "{events:?}"
+        );
+    }
+
+    #[test]
+    fn seq_continues_over_a_restart_and_input_held_is_reported() {
+        let data = case_data("a");
+        let mut m = monitor();
+        for k in 0..5 {
+            m.step_data(&data, k).unwrap();
+        }
+        m.restart(Estimator::new(
+            "robot",
+            Arc::new(robot()),
+            EstimatorConfig::default(),
+        ));
+        assert_eq!(m.accepted(), 5);
+        let o = m.step(0.0, &data.u[..1], &data.y[..2], true, true).unwrap();
+        assert_eq!((o.estimate.seq, o.estimate.input_held), (5, true));
+        // A rejected sample changes nothing.
+        assert!(m.step(0.0, &[], &data.y[..2], true, false).is_err());
+        assert_eq!(m.accepted(), 6);
+    }
+
+    #[test]
+    fn the_deviation_of_a_zero_nominal_is_absolute() {
+        let data = case_data("a");
+        let mut m = monitor();
+        let mut e = m.step_data(&data, 0).unwrap().estimate;
+        e.fault.parameters = vec!["theta".into()];
+        e.parameters["theta"] = 0.25;
+        let mut model = robot();
+        model.parameters[0].nominal = 0.0;
+        let ev = fault_event(&model, &e);
+        assert_eq!(ev.parameters["theta"].deviation, 0.25);
+        model.parameters[0].nominal = -2.0;
+        let ev = fault_event(&model, &e);
+        assert_eq!(ev.parameters["theta"].deviation, 2.25 / 2.0);
+    }
+}
