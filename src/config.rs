@@ -37,15 +37,10 @@
 //!   [`crate::service::wakeup`]): at low sample rates it halves the added latency on a VM, at
 //!   the price of idle CPUs polling (default null: no request);
 //! - `zenoh_config` — a Zenoh config file (JSON5) used when `--zenoh-config` is not given;
-//! - `estimator` — the estimator settings (unset keys keep [`EstimatorConfig::default`]):
-//!   - `window` (default 30), `prior` (`running` | `refilter`, default `refilter`),
-//!     `lead_in` (default null, i.e. the window), `inflate` (default 10);
-//!   - `detect` (`threshold` | `wald` | `lrt`, default `lrt`), `threshold` (default 0.10),
-//!     `alpha` (default 0.001), `alpha_name` (default 0.01), `persistence` (default 1);
-//!   - `max_iters` (default 100), `tol_grad` (default 1e-5), `smooth` (default true),
-//!     `hold` (`zoh` | `foh`, default `zoh`);
-//!   - `max_gap` — a time gap longer than this many median sampling intervals resets the
-//!     window (default 50; 0 = never).
+//! - `estimator` — the estimator settings, [`EstimatorSettings`]: the keys are its fields and
+//!   are also the estimator flags (`alpha_name`, `--alpha-name`); unset keys keep
+//!   [`EstimatorConfig::default`] (the README's configuration table lists the defaults, and
+//!   `tests/ux.rs` checks it against both).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -54,10 +49,8 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
-use crate::cli::EstimatorArgs;
-use kfml_core::detect::Method;
-use kfml_core::discretize::Hold;
-use kfml_core::estimator::{EstimatorConfig, PriorMode};
+use crate::cli::{estimator_config, EstimatorSettings, SettingsOrigin};
+use kfml_core::estimator::EstimatorConfig;
 use kfml_core::model::Model;
 use kfml_io::files::{load_model, read_text};
 use kfml_io::zenoh_args::ZenohArgs;
@@ -103,90 +96,6 @@ pub enum InputPairing {
     /// An input with timestamp ≥ t_{k−1} (SPEC §4 literally): one sample less latency when a
     /// controller publishes u_k after y_k, but u_k may then be stale by one sample.
     Previous,
-}
-
-/// The estimator part of the config file.
-#[derive(Debug, Clone, Default, Deserialize, serde::Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct EstimatorSettings {
-    /// Window length N.
-    pub window: Option<usize>,
-    /// Window prior.
-    pub prior: Option<PriorMode>,
-    /// Lead-in L of the refilter prior.
-    pub lead_in: Option<usize>,
-    /// Covariance inflation at the start of the lead-in.
-    pub inflate: Option<f64>,
-    /// Fault decision method.
-    pub detect: Option<Method>,
-    /// Relative band of the threshold rule.
-    pub threshold: Option<f64>,
-    /// False-alarm rate of the wald and lrt tests.
-    pub alpha: Option<f64>,
-    /// Second-stage rate of the lrt method's naming of parameters.
-    pub alpha_name: Option<f64>,
-    /// Windows to raise or clear a fault.
-    pub persistence: Option<usize>,
-    /// BFGS iteration cap.
-    pub max_iters: Option<u64>,
-    /// BFGS gradient tolerance.
-    pub tol_grad: Option<f64>,
-    /// Whether estimates carry the smoothed window.
-    pub smooth: Option<bool>,
-    /// Input hold between samples.
-    pub hold: Option<Hold>,
-    /// Gap (in median sampling intervals) that resets the window; 0 = never.
-    pub max_gap: Option<f64>,
-}
-
-impl EstimatorSettings {
-    /// These settings applied over `base`.
-    pub fn apply(&self, mut base: EstimatorConfig) -> EstimatorConfig {
-        if let Some(n) = self.window {
-            base.window = n;
-            base.detect.history = n;
-        }
-        if let Some(p) = self.prior {
-            base.prior = p;
-        }
-        if self.lead_in.is_some() {
-            base.lead_in = self.lead_in;
-        }
-        if let Some(v) = self.inflate {
-            base.inflate = v;
-        }
-        if let Some(m) = self.detect {
-            base.detect.method = m;
-        }
-        if let Some(v) = self.threshold {
-            base.detect.threshold = v;
-        }
-        if let Some(v) = self.alpha {
-            base.detect.alpha = v;
-        }
-        if let Some(v) = self.alpha_name {
-            base.detect.alpha_name = v;
-        }
-        if let Some(v) = self.persistence {
-            base.detect.persistence = v;
-        }
-        if let Some(v) = self.max_iters {
-            base.fit.max_iters = v;
-        }
-        if let Some(v) = self.tol_grad {
-            base.fit.tol_grad = v;
-        }
-        if let Some(v) = self.smooth {
-            base.smooth = v;
-        }
-        if let Some(v) = self.hold {
-            base.hold = v;
-        }
-        if let Some(v) = self.max_gap {
-            base.max_gap = v;
-        }
-        base
-    }
 }
 
 /// The config file, as written (`kfml serve -c FILE`).
@@ -293,7 +202,7 @@ pub struct ServeArgs {
     pub cpu_latency_us: Option<u32>,
     #[command(flatten)]
     #[allow(missing_docs)]
-    pub estimator: EstimatorArgs,
+    pub estimator: EstimatorSettings,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub zenoh: ZenohArgs,
@@ -399,6 +308,12 @@ impl ServeConfig {
                 (None, false) => field.to_string(),
             }
         };
+        let mut layers = vec![];
+        if let Some(p) = &args.config {
+            layers.push((SettingsOrigin::ConfigFile(p), &file.estimator));
+        }
+        layers.push((SettingsOrigin::Flags, &args.estimator));
+        let estimator = estimator_config(&layers)?;
         let model_path = match (&args.model, &file.model) {
             (Some(p), _) => p.clone(),
             (None, Some(p)) => p.clone(),
@@ -411,9 +326,7 @@ impl ServeConfig {
             .to_config_with(file.zenoh_config.as_deref())
             .context("Zenoh settings")?;
         let mut c = ServeConfig::new(model, zenoh);
-        c.estimator = args
-            .estimator
-            .apply(file.estimator.apply(EstimatorConfig::default()));
+        c.estimator = estimator;
         if let Some(v) = args.prefix.clone().or(file.prefix.clone()) {
             c.prefix = v;
         }
@@ -453,33 +366,21 @@ impl ServeConfig {
         if let Some(v) = args.cpu_latency_us.or(file.cpu_latency_us) {
             c.cpu_latency_us = Some(v);
         }
-        let e = &args.estimator;
         c.validate(|field| {
             let flag_set = match field {
                 "prefix" => args.prefix.is_some(),
                 "max_streams" => args.max_streams.is_some(),
                 "max_payload_bytes" => args.max_payload_bytes.is_some(),
                 "time_reset_s" => args.time_reset_s.is_some(),
-                "estimator.window" => e.window.is_some(),
-                "estimator.inflate" => e.inflate.is_some(),
-                "estimator.threshold" => e.threshold.is_some(),
-                "estimator.alpha" => e.alpha.is_some(),
-                "estimator.alpha_name" => e.alpha_name.is_some(),
-                "estimator.persistence" => e.persistence.is_some(),
-                "estimator.max_iters" => e.max_iters.is_some(),
-                "estimator.max_gap" => e.max_gap.is_some(),
                 _ => false,
             };
-            let flag = format!(
-                "--{}",
-                field.trim_start_matches("estimator.").replace('_', "-")
-            );
-            origin(field, flag_set, &flag)
+            origin(field, flag_set, &format!("--{}", field.replace('_', "-")))
         })?;
         Ok(c)
     }
 
-    /// Checks the settings; `origin(field)` says where a field's value came from.
+    /// Checks the daemon's own settings (the estimator's are checked by [`estimator_config`]);
+    /// `origin(field)` says where a field's value came from.
     pub fn validate(&self, origin: impl Fn(&str) -> String) -> Result<()> {
         let fail =
             |field: &str, reason: String| -> Result<()> { bail!("{}: {reason}", origin(field)) };
@@ -502,53 +403,6 @@ impl ServeConfig {
             fail(
                 "time_reset_s",
                 format!("{} must be a positive number of seconds", self.time_reset_s),
-            )?;
-        }
-        let e = &self.estimator;
-        if e.window == 0 {
-            fail("estimator.window", "must be at least 1".into())?;
-        }
-        if !(e.inflate.is_finite() && e.inflate >= 1.0) {
-            fail(
-                "estimator.inflate",
-                format!("{} must be a number ≥ 1", e.inflate),
-            )?;
-        }
-        let d = &e.detect;
-        if !(d.threshold.is_finite() && d.threshold > 0.0) {
-            fail(
-                "estimator.threshold",
-                format!("{} must be a positive number", d.threshold),
-            )?;
-        }
-        if !(d.alpha > 0.0 && d.alpha < 0.5) {
-            fail(
-                "estimator.alpha",
-                format!("{} must be in (0, 0.5)", d.alpha),
-            )?;
-        }
-        if !(d.alpha_name > 0.0 && d.alpha_name < 0.5) {
-            fail(
-                "estimator.alpha_name",
-                format!("{} must be in (0, 0.5)", d.alpha_name),
-            )?;
-        }
-        if d.persistence == 0 {
-            fail("estimator.persistence", "must be at least 1".into())?;
-        }
-        if !(e.max_gap.is_finite() && e.max_gap >= 0.0) {
-            fail(
-                "estimator.max_gap",
-                format!("{} must be a number ≥ 0 (0 = never reset)", e.max_gap),
-            )?;
-        }
-        if e.fit.max_iters == 0 {
-            fail("estimator.max_iters", "must be at least 1".into())?;
-        }
-        if !(e.fit.tol_grad.is_finite() && e.fit.tol_grad > 0.0) {
-            fail(
-                "estimator.tol_grad",
-                format!("{} must be a positive number", e.fit.tol_grad),
             )?;
         }
         Ok(())
@@ -615,7 +469,6 @@ mod tests {
         ]))
         .unwrap();
         assert_eq!(c.estimator.window, 10);
-        assert_eq!(c.estimator.detect.history, 10);
         assert_eq!(c.prefix, "fleet/kfml");
         let e = ServeConfig::from_args(&args(&["-c", &cfg, "--alpha", "2"])).unwrap_err();
         let msg = format!("{e:#}");

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use tokio::sync::{mpsc, oneshot, watch};
 
-use crate::cli::EstimatorArgs;
+use crate::cli::{scenario_estimator_config, EstimatorSettings};
 use crate::config::ServeConfig;
 use crate::service::Daemon;
 use kfml_core::data::DataSet;
@@ -68,7 +68,7 @@ pub struct DemoArgs {
     pub quiet: bool,
     #[command(flatten)]
     #[allow(missing_docs)]
-    pub estimator: EstimatorArgs,
+    pub estimator: EstimatorSettings,
 }
 
 /// The demo's resolved settings.
@@ -113,16 +113,7 @@ impl DemoArgs {
                 (name.to_string(), s, model)
             }
         };
-        let mut base = EstimatorConfig::default();
-        // The scenario's suggestions (window, input hold); flags override them.
-        if let Some(n) = scenario.window {
-            base.window = n;
-            base.detect.history = n;
-        }
-        if let Some(h) = scenario.hold {
-            base.hold = h;
-        }
-        let estimator = self.estimator.apply(base);
+        let estimator = scenario_estimator_config(&scenario, &self.estimator)?;
         if !(self.speed.is_finite() && self.speed >= 0.0) {
             bail!("--speed {}: must be a number ≥ 0", self.speed);
         }

@@ -13,7 +13,7 @@ use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
 
-use kfml_core::detect::{DetectConfig, Detector, Method, WindowEvidence};
+use kfml_core::detect::{DetectConfig, Method, WindowEvidence};
 use kfml_core::estimator::{Estimator, EstimatorConfig};
 use kfml_core::model::Model;
 use kfml_core::sim::{simulate, Scenario, SimError};
@@ -320,13 +320,7 @@ pub fn evaluate(
         let mut named: Vec<Vec<f64>> = vec![vec![]; np];
         let (mut misnamed, mut n_faulty) = (vec![0usize; np], 0usize);
         for run in &runs {
-            let mut det = Detector::new(
-                DetectConfig {
-                    history: cfg.estimator.window,
-                    ..dcfg.clone()
-                },
-                np,
-            );
+            let mut det = cfg.estimator.detector(dcfg.clone(), np);
             let mut first: Option<f64> = None;
             let mut first_named: Vec<Option<f64>> = vec![None; np];
             for w in run {
@@ -492,43 +486,62 @@ pub struct EvalArgs {
     pub json: Option<std::path::PathBuf>,
     #[command(flatten)]
     /// Estimator flags (window, prior, hold, detection settings of the first row).
-    pub estimator: crate::cli::EstimatorArgs,
+    pub estimator: crate::cli::EstimatorSettings,
 }
 
-/// Runs `kfml eval`: prints the table and writes the JSON report.
-pub fn run_cli(args: &EvalArgs) -> anyhow::Result<()> {
+/// What `kfml eval` runs, resolved from its flags before any run starts.
+#[derive(Debug, Clone)]
+pub struct EvalPlan {
+    /// The scenario.
+    pub scenario: Scenario,
+    /// Its model.
+    pub model: Arc<Model>,
+    /// The estimator settings, the methods compared, the seeds and the threads.
+    pub cfg: EvalConfig,
+}
+
+impl EvalArgs {
+    /// Loads the scenario and resolves the settings (the scenario's suggestions, then the
+    /// flags); an error here is bad usage or a bad file.
+    pub fn plan(&self) -> anyhow::Result<EvalPlan> {
+        let (scenario, model) = kfml_io::files::load_scenario(&self.scenario)?;
+        let estimator = crate::cli::scenario_estimator_config(&scenario, &self.estimator)?;
+        let chosen = estimator.detect.clone();
+        let mut methods = vec![chosen.clone()];
+        for m in [Method::Lrt, Method::Wald, Method::Threshold] {
+            if m != chosen.method {
+                methods.push(DetectConfig {
+                    method: m,
+                    ..chosen.clone()
+                });
+            }
+        }
+        let threads = self
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
+        let cfg = EvalConfig {
+            estimator,
+            methods,
+            seeds: (1..=self.seeds).collect(),
+            threads,
+        };
+        Ok(EvalPlan {
+            scenario,
+            model,
+            cfg,
+        })
+    }
+}
+
+/// Runs `kfml eval` as `plan`ned from `args`: prints the table and writes the JSON report.
+pub fn run_cli(args: &EvalArgs, plan: EvalPlan) -> anyhow::Result<()> {
     use anyhow::Context;
     use std::io::IsTerminal;
-    let (scenario, model) = kfml_io::files::load_scenario(&args.scenario)?;
-    // The scenario's suggestions (window, hold) first, then the flags.
-    let mut base = EstimatorConfig::default();
-    if let Some(n) = scenario.window {
-        base.window = n;
-        base.detect.history = n;
-    }
-    if let Some(h) = scenario.hold {
-        base.hold = h;
-    }
-    let estimator = args.estimator.apply(base);
-    let chosen = estimator.detect.clone();
-    let mut methods = vec![chosen.clone()];
-    for m in [Method::Lrt, Method::Wald, Method::Threshold] {
-        if m != chosen.method {
-            methods.push(DetectConfig {
-                method: m,
-                ..chosen.clone()
-            });
-        }
-    }
-    let threads = args
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
-    let cfg = EvalConfig {
-        estimator,
-        methods,
-        seeds: (1..=args.seeds).collect(),
-        threads,
-    };
+    let EvalPlan {
+        scenario,
+        model,
+        cfg,
+    } = plan;
     let bar = if std::io::stderr().is_terminal() {
         let b = indicatif::ProgressBar::new(args.seeds);
         b.set_style(

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use kfml::cli::{init_logging, EstimatorArgs, LogFormat};
+use kfml::cli::{estimator_config, init_logging, EstimatorSettings, LogFormat, SettingsOrigin};
 use kfml::config::{ServeArgs, ServeConfig};
 use kfml::demo::DemoArgs;
 use kfml_core::estimator::{Estimator, EstimatorConfig};
@@ -45,7 +45,7 @@ enum Command {
         #[arg(long, default_value = "robot")]
         stream: String,
         #[command(flatten)]
-        estimator: EstimatorArgs,
+        estimator: EstimatorSettings,
         /// The data CSV (t, inputs, outputs as named in the model).
         data: PathBuf,
     },
@@ -125,21 +125,27 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 Ok(())
             })
         }
-        Command::Demo(args) => block_on(async move {
+        Command::Demo(args) => {
+            // Bad flags are usage errors before the runtime or any Zenoh session starts.
             let opts = usage(args.options())?;
-            kfml::demo::run(opts).await?;
-            Ok(())
-        }),
-        Command::Eval(args) => Ok(kfml::eval::run_cli(&args)?),
+            block_on(async move {
+                kfml::demo::run(opts).await?;
+                Ok(())
+            })
+        }
+        Command::Eval(args) => {
+            let plan = usage(args.plan())?;
+            Ok(kfml::eval::run_cli(&args, plan)?)
+        }
         Command::Fit {
             model,
             stream,
             estimator,
             data,
         } => {
+            let cfg = usage(estimator_config(&[(SettingsOrigin::Flags, &estimator)]))?;
             let model = usage(load_model(&model))?;
             let data = usage(load_data(&data, &model))?;
-            let cfg = estimator.apply(EstimatorConfig::default());
             Ok(fit(&stream, model, cfg, &data)?)
         }
         Command::Simulate {

@@ -19,8 +19,6 @@ fn run_case(scenario: &str, seed: u64) -> Run {
         window: sc.window.unwrap(),
         ..Default::default()
     };
-    let mut cfg = cfg;
-    cfg.detect.history = cfg.window;
     let mut est = Estimator::new("robot", model.clone(), cfg);
     let np = model.n_params();
     let estimates = (0..data.len())

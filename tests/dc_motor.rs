@@ -189,7 +189,6 @@ async fn walk_through_serve_and_sim_publisher() {
     let data = simulate(&model, &scenario, 1).unwrap();
     let mut cfg = shipped_estimator_config();
     cfg.window = 50;
-    cfg.detect.history = 50;
     let want = reference("motor", model, cfg, &data, &est);
     assert_same_estimates(&est, &want, 1e-9);
     let st = status(&session, "motor").await;

@@ -68,8 +68,6 @@ pub struct DetectConfig {
     pub alpha_name: f64,
     /// Consecutive windows a test must fire (or be quiet) to raise (or clear) a flag.
     pub persistence: usize,
-    /// History length of the threshold rule's "moved" criterion (the window N by default).
-    pub history: usize,
 }
 
 impl Default for DetectConfig {
@@ -80,7 +78,6 @@ impl Default for DetectConfig {
             alpha: 1e-3,
             alpha_name: 0.01,
             persistence: 1,
-            history: 30,
         }
     }
 }
@@ -142,6 +139,8 @@ pub struct Detector {
     cfg: DetectConfig,
     flags: Vec<Flag>,
     stream_flag: Flag,
+    /// Length of the threshold rule's history (at least 1).
+    history_len: usize,
     history: VecDeque<Vec<f64>>,
     since: Option<f64>,
     z_crit: f64,
@@ -152,8 +151,9 @@ pub struct Detector {
 }
 
 impl Detector {
-    /// A detector for `k` parameters.
-    pub fn new(cfg: DetectConfig, k: usize) -> Self {
+    /// A detector for `k` parameters whose threshold rule compares p̂ with the mean of its last
+    /// `history` estimates (the estimator's window N: [`crate::estimator::EstimatorConfig::detector`]).
+    pub fn new(cfg: DetectConfig, k: usize, history: usize) -> Self {
         let alpha = cfg.alpha.clamp(1e-15, 0.5);
         let z_crit = Normal::standard().inverse_cdf(1.0 - alpha / 2.0);
         let z_name = Normal::standard().inverse_cdf(1.0 - cfg.alpha_name.clamp(1e-15, 0.5) / 2.0);
@@ -163,7 +163,8 @@ impl Detector {
         Detector {
             flags: vec![Flag::default(); k],
             stream_flag: Flag::default(),
-            history: VecDeque::with_capacity(cfg.history + 1),
+            history_len: history.max(1),
+            history: VecDeque::with_capacity(history.max(1) + 1),
             since: None,
             z_crit,
             z_name,
@@ -275,7 +276,7 @@ impl Detector {
         }
         if self.cfg.method == Method::Threshold {
             self.history.push_back(ev.estimate.to_vec());
-            while self.history.len() > self.cfg.history.max(1) {
+            while self.history.len() > self.history_len {
                 self.history.pop_front();
             }
         }
@@ -302,10 +303,10 @@ mod tests {
         let mut d = Detector::new(
             DetectConfig {
                 method: Method::Threshold,
-                history: 3,
                 ..Default::default()
             },
             2,
+            3,
         );
         let nom = [1.0, 1.0];
         let s = [None, None];
@@ -328,7 +329,7 @@ mod tests {
             persistence: 3,
             ..Default::default()
         };
-        let mut d = Detector::new(cfg, 1);
+        let mut d = Detector::new(cfg, 1, 30);
         let (nom, s) = ([1.0], [Some(0.01)]);
         let seq = [1.5, 1.5, 1.5, 1.0, 1.0, 1.0];
         let active: Vec<bool> = seq
@@ -346,7 +347,7 @@ mod tests {
             alpha: 0.05,
             ..Default::default()
         };
-        let mut d = Detector::new(cfg, 1);
+        let mut d = Detector::new(cfg, 1, 30);
         assert!((d.z_critical() - 1.959963984540054).abs() < 1e-9);
         assert!(!d.observe(ev(0.0, &[1.19], &[Some(0.1)], &[1.0])).active);
         assert!(d.observe(ev(0.1, &[1.21], &[Some(0.1)], &[1.0])).active);
@@ -357,6 +358,7 @@ mod tests {
                 ..Default::default()
             },
             1,
+            30,
         );
         assert!(!d.observe(ev(0.0, &[9.0], &[None], &[1.0])).active);
     }
@@ -368,7 +370,7 @@ mod tests {
             alpha: 0.05,
             ..Default::default()
         };
-        let mut d = Detector::new(cfg, 2);
+        let mut d = Detector::new(cfg, 2, 30);
         // χ²₂(0.95) = 5.991.
         let mut e = ev(0.0, &[1.0, 1.0], &[None, None], &[1.0, 1.0]);
         e.nll = Some((-100.0, -100.0 + 5.99 / 2.0));
@@ -388,7 +390,7 @@ mod tests {
             alpha_name: 0.05,
             ..Default::default()
         };
-        let mut d = Detector::new(cfg, 2);
+        let mut d = Detector::new(cfg, 2, 30);
         let std = [Some(0.01), Some(0.1)];
         // θ off by 2.5 sd (passes the 5 % naming stage), σ inside: joint test quiet → nothing named.
         let mut e = ev(0.0, &[1.025, 1.0], &std, &[1.0, 1.0]);

@@ -117,6 +117,12 @@ impl EstimatorConfig {
             PriorMode::Refilter => self.lead_in.unwrap_or(self.window),
         }
     }
+
+    /// A decision with `detect`'s settings over `k` parameters for this config's windows: the
+    /// threshold rule's history is the window N (derived here only, never set by hand).
+    pub fn detector(&self, detect: DetectConfig, k: usize) -> Detector {
+        Detector::new(detect, k, self.window.max(1))
+    }
 }
 
 /// Why a sample was not accepted. Nothing in the estimator changes when one is rejected.
@@ -275,13 +281,11 @@ impl Estimator {
     pub fn new(stream: &str, model: Arc<Model>, mut cfg: EstimatorConfig) -> Self {
         cfg.window = cfg.window.max(1);
         let k = model.n_params();
-        let mut detect = cfg.detect.clone();
-        detect.history = detect.history.max(1);
         let sys = model.matrices(&model.initial());
         Estimator {
             stream: stream.to_string(),
             lik: WindowLikelihood::new(&model).with_hold(cfg.hold),
-            detector: Detector::new(detect, k),
+            detector: cfg.detector(cfg.detect.clone(), k),
             running: RunningFilter {
                 discretizer: Discretizer::new(!model.dependence().a),
                 disc: Discrete::zeros(model.n(), model.m()),

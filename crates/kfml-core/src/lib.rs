@@ -23,6 +23,7 @@
 //! - [`smoother`]: the RTS smoother over the window;
 //! - [`detect`]: the fault decision (the paper's threshold rule, Wald, likelihood ratio);
 //! - [`estimator`]: one stream — window, running filter, window prior, warm start → [`wire::Estimate`];
+//! - [`settings`]: the estimator settings as written in a config file or given as flags, validated;
 //! - [`sim`]: the simulator of the model class and scenario files;
 //! - [`data`], [`wire`]: CSV data and the JSON payloads of the wire contract.
 //!
@@ -65,6 +66,7 @@ pub mod kernel;
 pub mod keys;
 pub mod likelihood;
 pub mod model;
+pub mod settings;
 pub mod sim;
 pub mod smoother;
 pub mod wire;
