@@ -1,4 +1,5 @@
-//! The `kfml serve` and `kfml demo` command lines: exit codes, error messages, outputs.
+//! The command lines of `kfml serve`, `fit`, `eval` and `demo`: exit codes, error messages
+//! (a bad estimator setting names its flag, or its file and key, in every command), outputs.
 
 mod common;
 
@@ -35,6 +36,132 @@ fn bad_config_is_a_usage_error_naming_file_and_field() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--alpha"));
     std::fs::remove_dir_all(&dir).ok();
+}
+
+fn run(args: &[&str]) -> (Option<i32>, String, String) {
+    let out = Command::new(kfml_bin()).args(args).output().unwrap();
+    let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+    (out.status.code(), text(&out.stdout), text(&out.stderr))
+}
+
+/// Asserts exit code 2 with a message on stderr that names `what`, and nothing on stdout.
+fn assert_usage_error(args: &[&str], what: &str) {
+    let (code, stdout, stderr) = run(args);
+    assert_eq!(code, Some(2), "{args:?}: {stderr}");
+    assert!(stderr.contains(what), "{args:?}: no {what:?} in {stderr}");
+    assert!(stdout.is_empty(), "{args:?}: {stdout}");
+}
+
+/// A bad estimator flag is a usage error naming the flag in `fit`, `eval` and `serve`, as a
+/// bad value in a config file names the file and the key.
+#[test]
+fn bad_estimator_settings_are_usage_errors_in_every_command() {
+    let model = repo("config/models/robot-joint.json");
+    let data = repo("tests/data/case_a_seed1.data.csv");
+    let scenario = repo("config/scenarios/case-b.json");
+    let (model, data, scenario) = (
+        model.to_str().unwrap(),
+        data.to_str().unwrap(),
+        scenario.to_str().unwrap(),
+    );
+    let fit = |flags: &[&str], what: &str| {
+        let mut v = vec!["fit", "--model", model];
+        v.extend_from_slice(flags);
+        v.push(data);
+        assert_usage_error(&v, what);
+    };
+    fit(&["--alpha=-1"], "--alpha: -1 must be in (0, 0.5)");
+    fit(&["--persistence", "0"], "--persistence: must be at least 1");
+    fit(&["--window", "1"], "--window: 1 is too short");
+    fit(&["--max-gap", "nan"], "--max-gap: NaN must be a number ≥ 0");
+    fit(&["--inflate", "0.5"], "--inflate");
+    let eval = |flags: &[&str], what: &str| {
+        let mut v = vec!["eval", "--scenario", scenario, "--seeds", "1"];
+        v.extend_from_slice(flags);
+        assert_usage_error(&v, what);
+    };
+    eval(&["--persistence", "0"], "--persistence: must be at least 1");
+    eval(&["--alpha-name", "0.5"], "--alpha-name");
+    let serve = |flags: &[&str], what: &str| {
+        let mut v = vec!["serve", "--model", model];
+        v.extend_from_slice(flags);
+        assert_usage_error(&v, what);
+    };
+    serve(&["--persistence", "0"], "--persistence");
+    serve(&["--alpha=-1"], "--alpha");
+    serve(&["--window", "1"], "--window");
+
+    // In a file: the file and the key; a bad flag over the file's value is named as the flag.
+    let dir = std::env::temp_dir().join(format!("kfml-cli-settings-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("bad-alpha.json");
+    std::fs::write(
+        &cfg,
+        format!(r#"{{"model": {model:?}, "estimator": {{"alpha": 2}}}}"#),
+    )
+    .unwrap();
+    let cfg = cfg.to_str().unwrap();
+    assert_usage_error(
+        &["serve", "-c", cfg],
+        "bad-alpha.json: field estimator.alpha: 2 must be in (0, 0.5)",
+    );
+    assert_usage_error(
+        &["serve", "-c", cfg, "--alpha", "0.7"],
+        "--alpha: 0.7 must be",
+    );
+    assert_usage_error(
+        &["serve", "-c", cfg, "--max-iters", "0"],
+        "bad-alpha.json: field estimator.alpha",
+    );
+    // A scenario's suggested window is checked like a flag, and named by the scenario file.
+    let sc = dir.join("short-window.json");
+    let text = std::fs::read_to_string(scenario)
+        .unwrap()
+        .replace("\"window\": 10", "\"window\": 1")
+        .replace("\"../models/robot-joint.json\"", &format!("{model:?}"));
+    assert!(text.contains("\"window\": 1,"), "{text}");
+    std::fs::write(&sc, text).unwrap();
+    let sc = sc.to_str().unwrap();
+    assert_usage_error(
+        &["eval", "--scenario", sc, "--seeds", "1"],
+        "short-window.json: field window: 1 is too short",
+    );
+    // … and the flag overrides the suggestion.
+    let json = dir.join("eval.json");
+    let (code, _, stderr) = run(&[
+        "eval",
+        "--scenario",
+        sc,
+        "--seeds",
+        "1",
+        "--window",
+        "10",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(0), "{stderr}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `kfml demo` with a bad estimator flag fails as bad usage before it starts the daemon or any
+/// Zenoh session: nothing is served, printed or written.
+#[test]
+fn demo_refuses_a_bad_estimator_flag_before_starting() {
+    let dir = std::env::temp_dir().join(format!("kfml-demo-bad-{}", std::process::id()));
+    let out = dir.to_str().unwrap();
+    for (flag, value) in [
+        ("--window", "1"),
+        ("--persistence", "0"),
+        ("--alpha", "0.5"),
+    ] {
+        let args = ["demo", "-q", "--out", out, flag, value];
+        let (code, stdout, stderr) = run(&args);
+        assert_eq!(code, Some(2), "{args:?}: {stderr}");
+        assert!(stderr.starts_with(&format!("kfml: {flag}: ")), "{stderr}");
+        assert!(!stderr.contains("serving"), "the daemon started: {stderr}");
+        assert!(stdout.is_empty(), "{stdout}");
+        assert!(!dir.exists(), "{} was created", dir.display());
+    }
 }
 
 /// The demo runs case b end to end and writes its JSON lines.

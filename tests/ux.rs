@@ -9,6 +9,8 @@ use std::process::{Command, Output};
 use std::time::Duration;
 
 use common::*;
+use kfml::cli::EstimatorSettings;
+use kfml_core::estimator::EstimatorConfig;
 use serde_json::Value;
 
 fn temp_dir(name: &str) -> PathBuf {
@@ -288,7 +290,8 @@ fn keys(v: &Value, prefix: &str, out: &mut BTreeSet<String>) {
 }
 
 /// The README's config table has one row per field of the config file (nested estimator keys
-/// included), no more, no fewer.
+/// included), no more, no fewer; its estimator defaults are the built-in ones, and its list of
+/// estimator flags has every flag of the estimator settings.
 #[test]
 fn readme_config_reference_matches_the_config_struct() {
     let mut want = BTreeSet::new();
@@ -303,11 +306,14 @@ fn readme_config_reference_matches_the_config_struct() {
         .split("\n## ")
         .find(|s| s.starts_with("Configuration (`config/kfml.json`)"))
         .expect("README section \"Configuration (`config/kfml.json`)\"");
-    let got: BTreeSet<String> = section
+    let rows: Vec<Vec<&str>> = section
         .lines()
-        .filter_map(|l| l.strip_prefix("| `"))
-        .filter_map(|l| l.split('`').next())
-        .map(str::to_string)
+        .filter(|l| l.starts_with("| `"))
+        .map(|l| l.trim_matches('|').split(" | ").map(str::trim).collect())
+        .collect();
+    let got: BTreeSet<String> = rows
+        .iter()
+        .map(|r| r[0].trim_matches('`').to_string())
         .collect();
     let missing: Vec<_> = want.difference(&got).collect();
     let extra: Vec<_> = got.difference(&want).collect();
@@ -315,6 +321,39 @@ fn readme_config_reference_matches_the_config_struct() {
         missing.is_empty() && extra.is_empty(),
         "README config table: missing rows {missing:?}, rows for no field {extra:?}"
     );
+    // The estimator rows' defaults are the built-in ones (`null (= N)` reads as null).
+    let defaults =
+        serde_json::to_value(EstimatorSettings::from(&EstimatorConfig::default())).unwrap();
+    for row in rows.iter().filter(|r| r[0].starts_with("`estimator.")) {
+        let key = row[0].trim_matches('`');
+        let field = key.trim_start_matches("estimator.");
+        let cell = row[1].split(' ').next().unwrap().trim_matches('`');
+        let readme: Value = serde_json::from_str(cell).unwrap_or_else(|_| Value::from(cell));
+        let want = &defaults[field];
+        let same = match (readme.as_f64(), want.as_f64()) {
+            (Some(a), Some(b)) => a == b,
+            _ => readme == *want,
+        };
+        assert!(
+            same,
+            "README: {key} defaults to {readme}, the estimator to {want}"
+        );
+    }
+    // Every estimator setting with a flag is in the README's list of estimator flags.
+    let flags = readme
+        .split("Estimator flags shared by")
+        .nth(1)
+        .and_then(|s| s.split("\n\n").next())
+        .expect("README paragraph \"Estimator flags shared by\"");
+    for field in defaults.as_object().unwrap().keys() {
+        let flag = kfml::cli::flag(field);
+        assert!(
+            !flag.starts_with("--")
+                || flags.contains(&format!("`{flag}`"))
+                || flags.contains(&format!("`{flag} ")),
+            "README's estimator flags miss {flag}"
+        );
+    }
     // The shipped config sets only fields of the table (it loads with deny_unknown_fields).
     let shipped: Value =
         serde_json::from_str(&std::fs::read_to_string(repo("config/kfml.json")).unwrap()).unwrap();
