@@ -25,6 +25,7 @@
 //! - [`estimator`]: one stream — window, running filter, window prior, warm start → [`wire::Estimate`];
 //! - [`monitor`]: the stream's outputs as values — estimates with their `seq` and fault events;
 //! - [`sink`]: where outputs go — the [`sink::OutputSink`] trait and the JSON-lines writer;
+//! - [`settings`]: the estimator settings as written in a config file or given as flags, validated;
 //! - [`sim`]: the simulator of the model class and scenario files;
 //! - [`data`], [`wire`]: CSV data and the JSON payloads of the wire contract.
 //!
@@ -68,6 +69,7 @@ pub mod keys;
 pub mod likelihood;
 pub mod model;
 pub mod monitor;
+pub mod settings;
 pub mod sim;
 pub mod sink;
 pub mod smoother;
