@@ -13,13 +13,17 @@
 //!
 //! This module parses text and computes; reading files is the caller's business.
 
+use std::fmt;
 use std::path::{Path, PathBuf};
 
+use indexmap::IndexMap;
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
-use serde_json::{Map, Value};
+use serde::de::{self, Deserializer, MapAccess, SeqAccess, Visitor};
+use serde::Deserialize;
+use serde_json::Value;
 
 use crate::data::DataSet;
 use crate::discretize::{discretize, Discrete};
@@ -248,214 +252,383 @@ pub struct Scenario {
     pub jitter: f64,
 }
 
-const SCENARIO_KEYS: &[&str] = &[
-    "name",
-    "description",
-    "model",
-    "duration",
-    "dt",
-    "substeps",
-    "window",
-    "hold",
-    "input",
-    "faults",
-    "jitter",
-];
+// The scenario file as written, decoded by serde: its types and field names are checked there
+// (errors carry the field's path through `serde_path_to_error`); presence, ranges and order are
+// checked by `Scenario::from_json` afterwards, with the same paths. Optional fields use
+// `present`, so that an explicit `null` is refused as the wrong type rather than taken as absent.
 
-/// Field-path-aware JSON helpers for one file.
-struct Parser<'a> {
-    origin: &'a str,
+/// An optional field: `None` when absent, never from `null`.
+fn present<'de, D: Deserializer<'de>, T: Deserialize<'de>>(d: D) -> Result<Option<T>, D::Error> {
+    T::deserialize(d).map(Some)
 }
 
-impl Parser<'_> {
-    fn err(&self, field: &str, reason: impl Into<String>) -> SimError {
-        SimError::Field {
-            origin: self.origin.to_string(),
-            field: field.to_string(),
-            reason: reason.into(),
-        }
+/// A `T` read from a JSON object only: serde's derive for a struct also takes a list of its
+/// fields' values in order, which a scenario file must not use.
+struct Object<T>(T);
+
+impl<'de, T: Deserialize<'de>> Deserialize<'de> for Object<T> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        T::deserialize(MapOnly(d)).map(Object)
+    }
+}
+
+/// A deserializer that offers its input as a map whatever is asked for (so anything else is
+/// refused as the wrong type).
+struct MapOnly<D>(D);
+
+impl<'de, D: Deserializer<'de>> Deserializer<'de> for MapOnly<D> {
+    type Error = D::Error;
+
+    fn deserialize_any<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, D::Error> {
+        self.0.deserialize_map(visitor)
     }
 
-    fn object<'v>(&self, v: &'v Value, field: &str) -> Result<&'v Map<String, Value>, SimError> {
-        v.as_object()
-            .ok_or_else(|| self.err(field, format!("expected an object, found {v}")))
+    serde::forward_to_deserialize_any! {
+        bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char str string bytes byte_buf
+        option unit unit_struct newtype_struct seq tuple tuple_struct map struct enum identifier
+        ignored_any
     }
+}
 
-    fn array<'v>(&self, v: &'v Value, field: &str) -> Result<&'v Vec<Value>, SimError> {
-        v.as_array()
-            .ok_or_else(|| self.err(field, format!("expected a list, found {v}")))
-    }
+/// A JSON number (always finite: JSON has no NaN or infinity, and the parser refuses overflow).
+#[derive(Debug, Clone, Copy)]
+struct Number(f64);
 
-    fn number(&self, v: &Value, field: &str) -> Result<f64, SimError> {
-        v.as_f64()
-            .filter(|x| x.is_finite())
-            .ok_or_else(|| self.err(field, format!("expected a finite number, found {v}")))
-    }
-
-    fn positive_integer(&self, v: &Value, field: &str) -> Result<usize, SimError> {
-        v.as_u64()
-            .filter(|&x| x >= 1)
-            .and_then(|x| usize::try_from(x).ok())
-            .ok_or_else(|| self.err(field, format!("expected a positive integer, found {v}")))
-    }
-
-    fn string(&self, v: &Value, field: &str) -> Result<String, SimError> {
-        v.as_str()
-            .map(str::to_string)
-            .ok_or_else(|| self.err(field, format!("expected a string, found {v}")))
-    }
-
-    /// Rejects keys of `map` not in `allowed` (typos would otherwise be silently ignored).
-    fn known_keys(
-        &self,
-        map: &Map<String, Value>,
-        prefix: &str,
-        allowed: &[&str],
-    ) -> Result<(), SimError> {
-        match map.keys().find(|k| !allowed.contains(&k.as_str())) {
-            Some(k) => Err(self.err(
-                &join(prefix, k),
-                format!("unknown field (expected one of {})", allowed.join(", ")),
-            )),
-            None => Ok(()),
-        }
-    }
-
-    /// A required finite number of `map`.
-    fn required(
-        &self,
-        map: &Map<String, Value>,
-        prefix: &str,
-        key: &str,
-        what: &str,
-    ) -> Result<f64, SimError> {
-        let field = join(prefix, key);
-        match map.get(key) {
-            Some(v) => self.number(v, &field),
-            None => Err(self.err(&field, format!("missing ({what})"))),
-        }
-    }
-
-    /// An optional finite number of `map`, `default` when absent.
-    fn optional(
-        &self,
-        map: &Map<String, Value>,
-        prefix: &str,
-        key: &str,
-        default: f64,
-    ) -> Result<f64, SimError> {
-        match map.get(key) {
-            Some(v) => self.number(v, &join(prefix, key)),
-            None => Ok(default),
-        }
-    }
-
-    fn signal(&self, v: &Value, field: &str) -> Result<Signal, SimError> {
-        if v.is_number() {
-            return Ok(Signal::Constant(self.number(v, field)?));
-        }
-        let map = v.as_object().ok_or_else(|| {
-            self.err(
-                field,
-                format!("expected a signal (a number, or an object with one of steps, sine, prbs, sum), found {v}"),
-            )
-        })?;
-        let mut keys = map.keys();
-        let (kind, body) = match (keys.next(), keys.next()) {
-            (Some(k), None) => (k.as_str(), &map[k]),
-            _ => {
-                return Err(self.err(
-                    field,
-                    "a signal object has exactly one key: steps, sine, prbs or sum",
-                ))
+impl<'de> Deserialize<'de> for Number {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl Visitor<'_> for V {
+            type Value = Number;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str("a number")
             }
-        };
-        let f = join(field, kind);
-        match kind {
-            "steps" => {
-                let list = self.array(body, &f)?;
-                if list.is_empty() {
-                    return Err(self.err(&f, "needs at least one [t, value] pair"));
-                }
-                let mut steps: Vec<(f64, f64)> = Vec::with_capacity(list.len());
-                for (i, pair) in list.iter().enumerate() {
-                    let fi = format!("{f}[{i}]");
-                    let pair = match pair.as_array() {
-                        Some(p) if p.len() == 2 => p,
-                        _ => {
-                            return Err(self.err(&fi, format!("expected [t, value], found {pair}")))
-                        }
-                    };
-                    let t = self.number(&pair[0], &fi)?;
-                    let value = self.number(&pair[1], &fi)?;
-                    if let Some(&(prev, _)) = steps.last() {
-                        if t <= prev {
-                            return Err(self.err(
-                                &fi,
-                                format!("time {t} is not after the previous step's {prev}"),
-                            ));
-                        }
-                    }
-                    steps.push((t, value));
-                }
-                Ok(Signal::Steps(steps))
+            fn visit_f64<E: de::Error>(self, v: f64) -> Result<Number, E> {
+                Ok(Number(v))
             }
-            "sine" => {
-                let m = self.object(body, &f)?;
-                self.known_keys(m, &f, &["amplitude", "frequency", "phase", "offset"])?;
-                Ok(Signal::Sine {
-                    amplitude: self.required(m, &f, "amplitude", "the sine's amplitude")?,
-                    frequency: self.required(
-                        m,
-                        &f,
-                        "frequency",
-                        "the sine's angular frequency, rad/s",
-                    )?,
-                    phase: self.optional(m, &f, "phase", 0.0)?,
-                    offset: self.optional(m, &f, "offset", 0.0)?,
+            fn visit_i64<E: de::Error>(self, v: i64) -> Result<Number, E> {
+                Ok(Number(v as f64))
+            }
+            fn visit_u64<E: de::Error>(self, v: u64) -> Result<Number, E> {
+                Ok(Number(v as f64))
+            }
+        }
+        d.deserialize_f64(V)
+    }
+}
+
+/// A JSON integer of at least `MIN`.
+#[derive(Debug, Clone, Copy)]
+struct Integer<const MIN: u64>(u64);
+
+impl<'de, const MIN: u64> Deserialize<'de> for Integer<MIN> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V<const MIN: u64>;
+        impl<const MIN: u64> Visitor<'_> for V<MIN> {
+            type Value = Integer<MIN>;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(match MIN {
+                    0 => "a non-negative integer",
+                    1 => "a positive integer",
+                    _ => "a larger integer",
                 })
             }
-            "prbs" => {
-                let m = self.object(body, &f)?;
-                self.known_keys(m, &f, &["amplitude", "period", "seed", "offset"])?;
-                let period = self.required(m, &f, "period", "the switching interval, s")?;
-                if period <= 0.0 {
-                    return Err(self.err(&join(&f, "period"), format!("{period} is not positive")));
+            fn visit_u64<E: de::Error>(self, v: u64) -> Result<Integer<MIN>, E> {
+                if v >= MIN {
+                    Ok(Integer(v))
+                } else {
+                    Err(E::invalid_value(de::Unexpected::Unsigned(v), &self))
                 }
-                let seed = match m.get("seed") {
-                    None => 1,
-                    Some(v) => v.as_u64().ok_or_else(|| {
-                        self.err(
-                            &join(&f, "seed"),
-                            format!("expected a non-negative integer, found {v}"),
-                        )
-                    })?,
+            }
+            fn visit_i64<E: de::Error>(self, v: i64) -> Result<Integer<MIN>, E> {
+                match u64::try_from(v) {
+                    Ok(v) => self.visit_u64(v),
+                    Err(_) => Err(E::invalid_value(de::Unexpected::Signed(v), &self)),
+                }
+            }
+        }
+        d.deserialize_u64(V::<MIN>)
+    }
+}
+
+/// The top level of a scenario file.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields, expecting = "a scenario object")]
+struct ScenarioFile {
+    #[serde(default, deserialize_with = "present")]
+    name: Option<String>,
+    #[serde(default, deserialize_with = "present")]
+    description: Option<String>,
+    #[serde(default, deserialize_with = "present")]
+    model: Option<String>,
+    #[serde(default, deserialize_with = "present")]
+    duration: Option<Number>,
+    #[serde(default, deserialize_with = "present")]
+    dt: Option<Number>,
+    #[serde(default, deserialize_with = "present")]
+    substeps: Option<Integer<1>>,
+    #[serde(default, deserialize_with = "present")]
+    window: Option<Integer<1>>,
+    #[serde(default, deserialize_with = "present")]
+    hold: Option<String>,
+    #[serde(default, deserialize_with = "present")]
+    input: Option<InputsFile>,
+    #[serde(default, deserialize_with = "present")]
+    faults: Option<Vec<Object<FaultFile>>>,
+    #[serde(default, deserialize_with = "present")]
+    jitter: Option<Number>,
+}
+
+/// `input`: signals keyed by input name (file order) or listed by position.
+enum InputsFile {
+    ByName(Vec<(String, SignalFile)>),
+    ByPosition(Vec<SignalFile>),
+}
+
+impl<'de> Deserialize<'de> for InputsFile {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = InputsFile;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str("an object keyed by input name or a list of signals")
+            }
+            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<InputsFile, A::Error> {
+                let mut list = vec![];
+                while let Some(s) = seq.next_element()? {
+                    list.push(s);
+                }
+                Ok(InputsFile::ByPosition(list))
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<InputsFile, A::Error> {
+                let mut named = vec![];
+                while let Some(entry) = map.next_entry()? {
+                    named.push(entry);
+                }
+                Ok(InputsFile::ByName(named))
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+/// A signal: a number, or an object with exactly one key naming its kind.
+enum SignalFile {
+    Constant(f64),
+    Steps(Vec<StepFile>),
+    Sine(SineFile),
+    Prbs(PrbsFile),
+    Sum(Vec<SignalFile>),
+}
+
+/// Why a signal object is not one.
+const ONE_KIND: &str = "a signal object has exactly one key: steps, sine, prbs or sum";
+
+impl<'de> Deserialize<'de> for SignalFile {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = SignalFile;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str("a signal (a number, or an object with one of steps, sine, prbs, sum)")
+            }
+            fn visit_f64<E: de::Error>(self, v: f64) -> Result<SignalFile, E> {
+                Ok(SignalFile::Constant(v))
+            }
+            fn visit_i64<E: de::Error>(self, v: i64) -> Result<SignalFile, E> {
+                Ok(SignalFile::Constant(v as f64))
+            }
+            fn visit_u64<E: de::Error>(self, v: u64) -> Result<SignalFile, E> {
+                Ok(SignalFile::Constant(v as f64))
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<SignalFile, A::Error> {
+                let Some(kind) = map.next_key::<String>()? else {
+                    return Err(de::Error::custom(ONE_KIND));
                 };
-                Ok(Signal::Prbs(Prbs {
-                    amplitude: self.required(m, &f, "amplitude", "the PRBS's amplitude")?,
-                    period,
-                    seed,
-                    offset: self.optional(m, &f, "offset", 0.0)?,
-                }))
-            }
-            "sum" => {
-                let list = self.array(body, &f)?;
-                if list.is_empty() {
-                    return Err(self.err(&f, "needs at least one signal"));
+                let signal = match kind.as_str() {
+                    "steps" => SignalFile::Steps(map.next_value()?),
+                    "sine" => SignalFile::Sine(map.next_value::<Object<_>>()?.0),
+                    "prbs" => SignalFile::Prbs(map.next_value::<Object<_>>()?.0),
+                    "sum" => SignalFile::Sum(map.next_value()?),
+                    other => {
+                        return Err(de::Error::custom(format!(
+                            "unknown signal kind {other:?} (expected a number, steps, sine, \
+                             prbs or sum)"
+                        )))
+                    }
+                };
+                match map.next_key::<de::IgnoredAny>()? {
+                    Some(_) => Err(de::Error::custom(ONE_KIND)),
+                    None => Ok(signal),
                 }
-                let parts = list
-                    .iter()
-                    .enumerate()
-                    .map(|(i, s)| self.signal(s, &format!("{f}[{i}]")))
-                    .collect::<Result<_, _>>()?;
-                Ok(Signal::Sum(parts))
             }
-            other => Err(self.err(
-                field,
-                format!(
-                    "unknown signal kind {other:?} (expected a number, steps, sine, prbs or sum)"
-                ),
-            )),
+        }
+        d.deserialize_any(V)
+    }
+}
+
+/// One `[t, value]` pair of a steps signal.
+struct StepFile(f64, f64);
+
+impl<'de> Deserialize<'de> for StepFile {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = StepFile;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str("a [t, value] pair")
+            }
+            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<StepFile, A::Error> {
+                let Some(Number(t)) = seq.next_element()? else {
+                    return Err(de::Error::invalid_length(0, &self));
+                };
+                let Some(Number(value)) = seq.next_element()? else {
+                    return Err(de::Error::invalid_length(1, &self));
+                };
+                let mut len = 2;
+                while seq.next_element::<de::IgnoredAny>()?.is_some() {
+                    len += 1;
+                }
+                if len > 2 {
+                    return Err(de::Error::invalid_length(len, &self));
+                }
+                Ok(StepFile(t, value))
+            }
+        }
+        d.deserialize_seq(V)
+    }
+}
+
+/// The body of a sine signal.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields, expecting = "a sine object")]
+struct SineFile {
+    #[serde(default, deserialize_with = "present")]
+    amplitude: Option<Number>,
+    #[serde(default, deserialize_with = "present")]
+    frequency: Option<Number>,
+    #[serde(default, deserialize_with = "present")]
+    phase: Option<Number>,
+    #[serde(default, deserialize_with = "present")]
+    offset: Option<Number>,
+}
+
+/// The body of a PRBS signal.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields, expecting = "a prbs object")]
+struct PrbsFile {
+    #[serde(default, deserialize_with = "present")]
+    amplitude: Option<Number>,
+    #[serde(default, deserialize_with = "present")]
+    period: Option<Number>,
+    #[serde(default, deserialize_with = "present")]
+    seed: Option<Integer<0>>,
+    #[serde(default, deserialize_with = "present")]
+    offset: Option<Number>,
+}
+
+/// One entry of `faults`.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields, expecting = "a fault object")]
+struct FaultFile {
+    #[serde(default, deserialize_with = "present")]
+    t: Option<Number>,
+    #[serde(default, deserialize_with = "present")]
+    parameters: Option<IndexMap<String, Number>>,
+    /// Free text, not used (any JSON value).
+    #[serde(default, rename = "description")]
+    _description: de::IgnoredAny,
+}
+
+/// A required field: its value, or the error that it is missing (`what` says what it is).
+fn required<T>(v: Option<T>, origin: &str, field: &str, what: &str) -> Result<T, SimError> {
+    v.ok_or_else(|| field_error(origin, field, format!("missing ({what})")))
+}
+
+/// A required number.
+fn required_number(
+    v: Option<Number>,
+    origin: &str,
+    field: &str,
+    what: &str,
+) -> Result<f64, SimError> {
+    required(v, origin, field, what).map(|Number(x)| x)
+}
+
+fn field_error(origin: &str, field: &str, reason: impl Into<String>) -> SimError {
+    SimError::Field {
+        origin: origin.to_string(),
+        field: field.to_string(),
+        reason: reason.into(),
+    }
+}
+
+/// Checks a signal as read (steps non-empty and increasing, required fields, positive
+/// period, sums non-empty) and makes it a [`Signal`]; `field` is its path.
+fn signal(s: SignalFile, origin: &str, field: &str) -> Result<Signal, SimError> {
+    let err = |f: &str, reason: String| field_error(origin, f, reason);
+    match s {
+        SignalFile::Constant(v) => Ok(Signal::Constant(v)),
+        SignalFile::Steps(list) => {
+            let f = join(field, "steps");
+            if list.is_empty() {
+                return Err(err(&f, "needs at least one [t, value] pair".into()));
+            }
+            let mut steps: Vec<(f64, f64)> = Vec::with_capacity(list.len());
+            for (i, StepFile(t, value)) in list.into_iter().enumerate() {
+                if let Some(&(prev, _)) = steps.last() {
+                    if t <= prev {
+                        return Err(err(
+                            &format!("{f}[{i}]"),
+                            format!("time {t} is not after the previous step's {prev}"),
+                        ));
+                    }
+                }
+                steps.push((t, value));
+            }
+            Ok(Signal::Steps(steps))
+        }
+        SignalFile::Sine(m) => {
+            let f = join(field, "sine");
+            let need = |v, key, what| required_number(v, origin, &join(&f, key), what);
+            Ok(Signal::Sine {
+                amplitude: need(m.amplitude, "amplitude", "the sine's amplitude")?,
+                frequency: need(
+                    m.frequency,
+                    "frequency",
+                    "the sine's angular frequency, rad/s",
+                )?,
+                phase: m.phase.map_or(0.0, |Number(x)| x),
+                offset: m.offset.map_or(0.0, |Number(x)| x),
+            })
+        }
+        SignalFile::Prbs(m) => {
+            let f = join(field, "prbs");
+            let need = |v, key, what| required_number(v, origin, &join(&f, key), what);
+            let period = need(m.period, "period", "the switching interval, s")?;
+            if period <= 0.0 {
+                return Err(err(
+                    &join(&f, "period"),
+                    format!("{period} is not positive"),
+                ));
+            }
+            Ok(Signal::Prbs(Prbs {
+                amplitude: need(m.amplitude, "amplitude", "the PRBS's amplitude")?,
+                period,
+                seed: m.seed.map_or(1, |Integer(s)| s),
+                offset: m.offset.map_or(0.0, |Number(x)| x),
+            }))
+        }
+        SignalFile::Sum(list) => {
+            let f = join(field, "sum");
+            if list.is_empty() {
+                return Err(err(&f, "needs at least one signal".into()));
+            }
+            let parts = list
+                .into_iter()
+                .enumerate()
+                .map(|(i, s)| signal(s, origin, &format!("{f}[{i}]")))
+                .collect::<Result<_, _>>()?;
+            Ok(Signal::Sum(parts))
         }
     }
 }
@@ -478,53 +651,64 @@ struct Regime {
 }
 
 impl Scenario {
-    /// Parses a scenario from JSON text; `origin` (usually the file name) prefixes every error.
+    /// Parses a scenario from JSON text; `origin` (usually the file name) prefixes every error,
+    /// and a field's error names its path, e.g. `faults[0].t`.
     pub fn from_json(text: &str, origin: &str) -> Result<Scenario, SimError> {
-        let ps = Parser { origin };
         let root: Value = serde_json::from_str(text).map_err(|source| SimError::Json {
             origin: origin.to_string(),
             source,
         })?;
-        let top = ps.object(&root, "(top level)")?;
-        ps.known_keys(top, "", SCENARIO_KEYS)?;
+        // Decoded from the parsed value, not the text: a syntax error keeps its line and
+        // column (above), and a field error is its path and what is wrong with it.
+        let file: Object<ScenarioFile> = serde_path_to_error::deserialize(root).map_err(|e| {
+            let field = match e.path().to_string() {
+                root if root == "." => "(top level)".to_string(),
+                path => path,
+            };
+            field_error(origin, &field, e.into_inner().to_string())
+        })?;
+        let file = file.0;
+        let err = |field: &str, reason: String| field_error(origin, field, reason);
+        let need = |v, key, what| required_number(v, origin, key, what);
 
-        let text_field = |key: &str| top.get(key).map(|v| ps.string(v, key)).transpose();
-        let name = text_field("name")?;
-        let description = text_field("description")?;
-        let model = text_field("model")?
-            .ok_or_else(|| ps.err("model", "missing (the model file, relative to this file)"))?;
-
-        let duration = ps.required(top, "", "duration", "the run's length in seconds")?;
+        let model = required(
+            file.model,
+            origin,
+            "model",
+            "the model file, relative to this file",
+        )?;
+        let duration = need(file.duration, "duration", "the run's length in seconds")?;
         if duration <= 0.0 {
-            return Err(ps.err("duration", format!("{duration} is not positive")));
+            return Err(err("duration", format!("{duration} is not positive")));
         }
-        let dt = ps.required(top, "", "dt", "the sampling period in seconds, e.g. 0.1")?;
+        let dt = need(file.dt, "dt", "the sampling period in seconds, e.g. 0.1")?;
         if dt <= 0.0 {
-            return Err(ps.err("dt", format!("{dt} is not positive")));
+            return Err(err("dt", format!("{dt} is not positive")));
         }
         if dt > duration {
-            return Err(ps.err(
+            return Err(err(
                 "dt",
                 format!("the sampling period {dt} exceeds the duration {duration}"),
             ));
         }
-        let substeps = match top.get("substeps") {
-            Some(v) => ps.positive_integer(v, "substeps")?,
+        let count = |v: Integer<1>, field: &str| {
+            usize::try_from(v.0).map_err(|_| err(field, format!("{} is too large", v.0)))
+        };
+        let substeps = match file.substeps {
+            Some(v) => count(v, "substeps")?,
             None => ((dt / MAX_FINE_STEP - 1e-6).ceil() as usize).max(1),
         };
-        let window = top
-            .get("window")
-            .map(|v| ps.positive_integer(v, "window"))
-            .transpose()?;
-        let hold = text_field("hold")?
+        let window = file.window.map(|v| count(v, "window")).transpose()?;
+        let hold = file
+            .hold
             .map(|h| {
                 h.parse::<crate::discretize::Hold>()
-                    .map_err(|e| ps.err("hold", e))
+                    .map_err(|e| err("hold", e))
             })
             .transpose()?;
-        let jitter = ps.optional(top, "", "jitter", 0.0)?;
+        let jitter = file.jitter.map_or(0.0, |Number(x)| x);
         if jitter < 0.0 || jitter > MAX_JITTER_FRACTION * dt {
-            return Err(ps.err(
+            return Err(err(
                 "jitter",
                 format!(
                     "{jitter} s is outside [0, {MAX_JITTER_FRACTION}·dt] = [0, {}] s \
@@ -534,59 +718,50 @@ impl Scenario {
             ));
         }
 
-        let input = match top.get("input") {
+        let input = match file.input {
             None => Inputs::ByName(vec![]),
-            Some(Value::Array(list)) => Inputs::ByPosition(
-                list.iter()
+            Some(InputsFile::ByPosition(list)) => Inputs::ByPosition(
+                list.into_iter()
                     .enumerate()
-                    .map(|(i, s)| ps.signal(s, &format!("input[{i}]")))
+                    .map(|(i, s)| signal(s, origin, &format!("input[{i}]")))
                     .collect::<Result<_, _>>()?,
             ),
-            Some(Value::Object(map)) => Inputs::ByName(
-                map.iter()
-                    .map(|(k, s)| Ok((k.clone(), ps.signal(s, &join("input", k))?)))
+            Some(InputsFile::ByName(named)) => Inputs::ByName(
+                named
+                    .into_iter()
+                    .map(|(k, s)| {
+                        let s = signal(s, origin, &join("input", &k))?;
+                        Ok((k, s))
+                    })
                     .collect::<Result<_, SimError>>()?,
             ),
-            Some(v) => {
-                return Err(ps.err(
-                    "input",
-                    format!(
-                        "expected an object keyed by input name or a list of signals, found {v}"
-                    ),
-                ))
-            }
         };
 
         let mut faults = vec![];
-        if let Some(v) = top.get("faults") {
-            for (i, f) in ps.array(v, "faults")?.iter().enumerate() {
-                let fi = format!("faults[{i}]");
-                let m = ps.object(f, &fi)?;
-                ps.known_keys(m, &fi, &["t", "parameters", "description"])?;
-                let t = ps.required(m, &fi, "t", "the fault's onset time, s")?;
-                if t < 0.0 {
-                    return Err(ps.err(&join(&fi, "t"), format!("{t} is negative")));
-                }
-                let fp = join(&fi, "parameters");
-                let params = m
-                    .get("parameters")
-                    .ok_or_else(|| ps.err(&fp, "missing (the parameters' values from t on)"))?;
-                let params = ps.object(params, &fp)?;
-                if params.is_empty() {
-                    return Err(ps.err(&fp, "names no parameter"));
-                }
-                let parameters = params
-                    .iter()
-                    .map(|(k, v)| Ok((k.clone(), ps.number(v, &join(&fp, k))?)))
-                    .collect::<Result<_, SimError>>()?;
-                faults.push(Fault { t, parameters });
+        for (i, Object(f)) in file.faults.unwrap_or_default().into_iter().enumerate() {
+            let fi = format!("faults[{i}]");
+            let t = required_number(f.t, origin, &join(&fi, "t"), "the fault's onset time, s")?;
+            if t < 0.0 {
+                return Err(err(&join(&fi, "t"), format!("{t} is negative")));
             }
+            let fp = join(&fi, "parameters");
+            let params = required(
+                f.parameters,
+                origin,
+                &fp,
+                "the parameters' values from t on",
+            )?;
+            if params.is_empty() {
+                return Err(err(&fp, "names no parameter".into()));
+            }
+            let parameters = params.into_iter().map(|(k, Number(v))| (k, v)).collect();
+            faults.push(Fault { t, parameters });
         }
 
         Ok(Scenario {
             origin: origin.to_string(),
-            name,
-            description,
+            name: file.name,
+            description: file.description,
             model,
             duration,
             dt,
@@ -1223,6 +1398,92 @@ mod tests {
         assert_eq!(field, "jitter");
         assert!(matches!(
             Scenario::from_json("{", "bad.json"),
+            Err(SimError::Json { .. })
+        ));
+    }
+
+    #[test]
+    fn every_rule_has_its_message_and_path() {
+        // (the fields after model, duration and dt; the error's field; its reason).
+        let cases = [
+            (r#""durration": 2"#, "durration", "unknown field `durration`, expected one of `name`, `description`, `model`, `duration`, `dt`, `substeps`, `window`, `hold`, `input`, `faults`, `jitter`"),
+            (r#""name": 3"#, "name", "invalid type: integer `3`, expected a string"),
+            (r#""duration": "1""#, "duration", "invalid type: string \"1\", expected a number"),
+            (r#""duration": 0"#, "duration", "0 is not positive"),
+            (r#""dt": -0.1"#, "dt", "-0.1 is not positive"),
+            (r#""dt": 2"#, "dt", "the sampling period 2 exceeds the duration 1"),
+            (r#""substeps": 0"#, "substeps", "invalid value: integer `0`, expected a positive integer"),
+            (r#""substeps": 1.5"#, "substeps", "invalid type: floating point `1.5`, expected a positive integer"),
+            (r#""window": -3"#, "window", "invalid value: integer `-3`, expected a positive integer"),
+            (r#""window": null"#, "window", "invalid type: null, expected a positive integer"),
+            (r#""hold": "cubic""#, "hold", "unknown input hold \"cubic\" (expected zoh or foh)"),
+            (r#""jitter": -0.01"#, "jitter", "-0.01 s is outside [0, 0.2·dt]"),
+            (r#""input": 3"#, "input", "invalid type: integer `3`, expected an object keyed by input name or a list of signals"),
+            (r#""input": ["x"]"#, "input[0]", "invalid type: string \"x\", expected a signal (a number, or an object with one of steps, sine, prbs, sum)"),
+            (r#""input": {"u": {}}"#, "input.u", "a signal object has exactly one key: steps, sine, prbs or sum"),
+            (r#""input": {"u": {"steps": [[0, 1]], "sine": 1}}"#, "input.u", "a signal object has exactly one key"),
+            (r#""input": {"u": {"ramp": 1}}"#, "input.u", "unknown signal kind \"ramp\" (expected a number, steps, sine, prbs or sum)"),
+            (r#""input": {"u": {"steps": []}}"#, "input.u.steps", "needs at least one [t, value] pair"),
+            (r#""input": {"u": {"steps": [[0]]}}"#, "input.u.steps[0]", "invalid length 1, expected a [t, value] pair"),
+            (r#""input": {"u": {"steps": [[0, 1, 2]]}}"#, "input.u.steps[0]", "invalid length 3, expected a [t, value] pair"),
+            (r#""input": {"u": {"steps": [[0, "a"]]}}"#, "input.u.steps[0][1]", "invalid type: string \"a\", expected a number"),
+            (r#""input": {"u": {"steps": [[1, 0], [0.5, 1]]}}"#, "input.u.steps[1]", "time 0.5 is not after the previous step's 1"),
+            (r#""input": {"u": {"sine": [1, 2]}}"#, "input.u.sine", "invalid type: sequence, expected a sine object"),
+            (r#""input": {"u": {"sine": {"frequency": 1}}}"#, "input.u.sine.amplitude", "missing (the sine's amplitude)"),
+            (r#""input": {"u": {"sine": {"amplitude": 1, "frequency": 1, "phaze": 0}}}"#, "input.u.sine.phaze", "unknown field `phaze`, expected one of `amplitude`, `frequency`, `phase`, `offset`"),
+            (r#""input": {"u": {"prbs": {"amplitude": 1}}}"#, "input.u.prbs.period", "missing (the switching interval, s)"),
+            (r#""input": {"u": {"prbs": {"amplitude": 1, "period": -1}}}"#, "input.u.prbs.period", "-1 is not positive"),
+            (r#""input": {"u": {"prbs": {"amplitude": 1, "period": 1, "seed": -1}}}"#, "input.u.prbs.seed", "invalid value: integer `-1`, expected a non-negative integer"),
+            (r#""input": {"u": {"prbs": {"period": 1}}}"#, "input.u.prbs.amplitude", "missing (the PRBS's amplitude)"),
+            (r#""input": {"u": {"sum": []}}"#, "input.u.sum", "needs at least one signal"),
+            (r#""input": {"u": {"sum": [1, {"ramp": 2}]}}"#, "input.u.sum[1]", "unknown signal kind \"ramp\""),
+            (r#""faults": {}"#, "faults", "invalid type: map, expected a sequence"),
+            (r#""faults": [[1, {"a": 1}]]"#, "faults[0]", "invalid type: sequence, expected a fault object"),
+            (r#""faults": [{"t": "x", "parameters": {"a": 1}}]"#, "faults[0].t", "invalid type: string \"x\", expected a number"),
+            (r#""faults": [{"parameters": {"a": 1}}]"#, "faults[0].t", "missing (the fault's onset time, s)"),
+            (r#""faults": [{"t": -1, "parameters": {"a": 1}}]"#, "faults[0].t", "-1 is negative"),
+            (r#""faults": [{"t": 1}]"#, "faults[0].parameters", "missing (the parameters' values from t on)"),
+            (r#""faults": [{"t": 1, "parameters": {}}]"#, "faults[0].parameters", "names no parameter"),
+            (r#""faults": [{"t": 1, "parameters": {"a": true}}]"#, "faults[0].parameters.a", "invalid type: boolean `true`, expected a number"),
+            (r#""faults": [{"t": 1, "parameters": {"a": 1}, "when": 2}]"#, "faults[0].when", "unknown field `when`, expected one of `t`, `parameters`, `description`"),
+        ];
+        for (extra, want_field, want_reason) in cases {
+            let text = format!(r#"{{"model": "m", "duration": 1, "dt": 0.1, {extra}}}"#);
+            match Scenario::from_json(&text, "bad.json") {
+                Err(SimError::Field { field, reason, .. }) => {
+                    assert_eq!(field, want_field, "{text}");
+                    assert!(reason.starts_with(want_reason), "{text}: {reason}");
+                }
+                other => panic!("{text}: expected a field error, got {other:?}"),
+            }
+        }
+        // The whole message: the file, the field's path, what is wrong.
+        let err = Scenario::from_json(
+            r#"{"model": "m", "duration": 1, "dt": 0.1, "faults": [{"t": "x", "parameters": {"a": 1}}]}"#,
+            "bad.json",
+        )
+        .unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "bad.json: field faults[0].t: invalid type: string \"x\", expected a number"
+        );
+        for top in ["[1]", "3", "null"] {
+            let (_, field) = field_error(top);
+            assert_eq!(field, "(top level)", "{top}");
+        }
+        let (_, field) = field_error(r#"{"duration": 1, "dt": 0.1}"#);
+        assert_eq!(field, "model");
+        let (_, field) = field_error(r#"{"model": "m", "duration": 1}"#);
+        assert_eq!(field, "dt");
+        // A fault's description is free text of any kind; JSON cannot hold a non-finite number.
+        scenario(
+            r#"{"model": "m", "duration": 1, "dt": 0.1, "faults": [{"t": 1, "parameters": {"a": 1}, "description": {"why": 2}}]}"#,
+        );
+        assert!(matches!(
+            Scenario::from_json(
+                r#"{"model": "m", "duration": 1e999, "dt": 0.1}"#,
+                "bad.json"
+            ),
             Err(SimError::Json { .. })
         ));
     }
