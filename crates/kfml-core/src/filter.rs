@@ -1,12 +1,23 @@
-//! The Kalman filter's predict and update steps (paper eqs. 3–4) on a state-and-covariance value.
+//! The Kalman filter's step (paper eqs. 3–4): the time update and the measurement update, written
+//! once over nalgebra's dimension types, and on a heap [`Gaussian`] for callers that hold one.
 //!
-//! The update factors the innovation covariance S = C P⁻ Cᵀ + R by Cholesky (never inverts it)
-//! and uses the Joseph form P = (I − K C) P⁻ (I − K C)ᵀ + K R Kᵀ, symmetrised, so P stays
-//! symmetric and positive semi-definite even when K is computed with rounding error.
+//! The update factors the innovation covariance S = C P⁻ Cᵀ + R by Cholesky (S⁻¹, where a form
+//! needs it, comes from the factor) and uses the Joseph form P = (I − K C) P⁻ (I − K C)ᵀ + K R Kᵀ, symmetrised, so
+//! P stays symmetric and positive semi-definite even when K is computed with rounding error.
+//!
+//! The step's equations are evaluated in one of two arithmetic [`Form`]s, which differ in rounding
+//! only: [`Fast`], the window pass's ([`crate::pass`]: S⁻¹ formed once from the factor, which
+//! the sensitivities need anyway, the factored Joseph product of [`crate::kernel`], fused
+//! multiply-adds where the CPU has them), and [`Reference`], what the running filter has always
+//! computed (solves with the factor, the textbook Joseph product, nalgebra's products), kept for
+//! [`predict`] and [`update`] because the running filter's state is published and enters every
+//! window prior.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::allocator::Allocator;
+use nalgebra::{Cholesky, DMatrix, DVector, DefaultAllocator, Dim, OMatrix, OVector};
 
-use crate::discretize::Discrete;
+use crate::discretize::{Discrete, Hold};
+use crate::kernel;
 use crate::model::SystemMatrices;
 
 /// ln(2π).
@@ -53,7 +64,7 @@ pub struct UpdateTerm {
 }
 
 /// One sample's NLL term ½ rᵀS⁻¹r + ½ ln det S + (r/2) ln 2π, from rᵀS⁻¹r and the diagonal of
-/// the Cholesky factor L of S (ln det S = 2 ln Π Lᵢᵢ); shared by every filter pass. One
+/// the Cholesky factor L of S (ln det S = 2 ln Π Lᵢᵢ); [`measure`]'s, in both forms. One
 /// logarithm of the product (the fit's passes take one per sample), the sum of the logarithms
 /// where the product would leave the normal range.
 pub fn innovation_nll(mahalanobis: f64, l_diagonal: impl Iterator<Item = f64>, r: usize) -> f64 {
@@ -72,85 +83,480 @@ pub fn innovation_nll(mahalanobis: f64, l_diagonal: impl Iterator<Item = f64>, r
     0.5 * mahalanobis + half_ln_det + 0.5 * r as f64 * LN_2PI
 }
 
+/// The arithmetic a step's equations are evaluated in. Both forms compute the same quantities;
+/// they differ in rounding only (see the module documentation).
+pub trait Form {
+    /// How the form keeps S⁻¹: the matrix where it forms it, nothing where it solves with the
+    /// Cholesky factor instead.
+    type Inverse<R: Dim>
+    where
+        DefaultAllocator: Allocator<R, R>;
+
+    /// The product a · b.
+    fn mul<R1: Dim, C1: Dim, C2: Dim>(
+        a: &OMatrix<f64, R1, C1>,
+        b: &OMatrix<f64, C1, C2>,
+    ) -> OMatrix<f64, R1, C2>
+    where
+        DefaultAllocator: Allocator<R1, C1> + Allocator<C1, C2> + Allocator<R1, C2>;
+
+    /// y + a b (an input's term added to a mean).
+    fn add_mul<R1: Dim, C1: Dim>(
+        y: OVector<f64, R1>,
+        a: &OMatrix<f64, R1, C1>,
+        b: &OVector<f64, C1>,
+    ) -> OVector<f64, R1>
+    where
+        DefaultAllocator: Allocator<R1, C1> + Allocator<C1> + Allocator<R1>;
+
+    /// y − a b (the feedthrough's term taken from an innovation).
+    fn sub_mul<R1: Dim, C1: Dim>(
+        y: OVector<f64, R1>,
+        a: &OMatrix<f64, R1, C1>,
+        b: &OVector<f64, C1>,
+    ) -> OVector<f64, R1>
+    where
+        DefaultAllocator: Allocator<R1, C1> + Allocator<C1> + Allocator<R1>;
+
+    /// Φ P Φᵀ; `p_phit` is P Φᵀ where the caller has it already (the sensitivity pass shares
+    /// it), which the fast form starts from.
+    fn propagate<N: Dim>(
+        phi: &OMatrix<f64, N, N>,
+        phi_t: &OMatrix<f64, N, N>,
+        p: &OMatrix<f64, N, N>,
+        p_phit: Option<&OMatrix<f64, N, N>>,
+    ) -> OMatrix<f64, N, N>
+    where
+        DefaultAllocator: Allocator<N, N>;
+
+    /// (S⁻¹ as the form keeps it, S⁻¹ r, the gain K = P Cᵀ S⁻¹) from the Cholesky factor of S.
+    fn apply_inverse<N: Dim, R: Dim>(
+        chol: &Cholesky<f64, R>,
+        r: &OVector<f64, R>,
+        pct: &OMatrix<f64, N, R>,
+    ) -> Inverted<Self, N, R>
+    where
+        DefaultAllocator: Allocator<R, R> + Allocator<R> + Allocator<N, R> + Allocator<R, N>;
+
+    /// The Joseph-form covariance (I − K C) P (I − K C)ᵀ + K R Kᵀ, before symmetrising.
+    fn joseph<N: Dim, M: Dim, R: Dim>(
+        p: &OMatrix<f64, N, N>,
+        inn: &Innovation<N, R, Self>,
+        h: &Observation<'_, N, M, R>,
+    ) -> OMatrix<f64, N, N>
+    where
+        Self: Sized,
+        DefaultAllocator: FilterAlloc<N, M, R>;
+}
+
+/// What [`Form::apply_inverse`] returns: S⁻¹ as the form keeps it, S⁻¹ r and the gain.
+pub type Inverted<F, N, R> = (<F as Form>::Inverse<R>, OVector<f64, R>, OMatrix<f64, N, R>);
+
+/// The running filter's arithmetic: Cholesky solves for S⁻¹ r and K, the textbook Joseph
+/// product, P⁻ = (Φ P) Φᵀ + Qd, nalgebra's products and `gemv` accumulations.
+#[derive(Debug, Clone, Copy)]
+pub struct Reference;
+
+/// The window pass's arithmetic: S⁻¹ formed once from the factor and multiplied by, the factored
+/// Joseph product, P⁻ = Φ (P Φᵀ) + Qd, the products of [`crate::kernel`] (fused multiply-adds
+/// with `FMA`).
+#[derive(Debug, Clone, Copy)]
+pub struct Fast<const FMA: bool>;
+
+impl Form for Reference {
+    type Inverse<R: Dim>
+        = ()
+    where
+        DefaultAllocator: Allocator<R, R>;
+
+    fn mul<R1: Dim, C1: Dim, C2: Dim>(
+        a: &OMatrix<f64, R1, C1>,
+        b: &OMatrix<f64, C1, C2>,
+    ) -> OMatrix<f64, R1, C2>
+    where
+        DefaultAllocator: Allocator<R1, C1> + Allocator<C1, C2> + Allocator<R1, C2>,
+    {
+        a * b
+    }
+
+    fn add_mul<R1: Dim, C1: Dim>(
+        mut y: OVector<f64, R1>,
+        a: &OMatrix<f64, R1, C1>,
+        b: &OVector<f64, C1>,
+    ) -> OVector<f64, R1>
+    where
+        DefaultAllocator: Allocator<R1, C1> + Allocator<C1> + Allocator<R1>,
+    {
+        if a.ncols() > 0 {
+            y.gemv(1.0, a, b, 1.0);
+        }
+        y
+    }
+
+    fn sub_mul<R1: Dim, C1: Dim>(
+        mut y: OVector<f64, R1>,
+        a: &OMatrix<f64, R1, C1>,
+        b: &OVector<f64, C1>,
+    ) -> OVector<f64, R1>
+    where
+        DefaultAllocator: Allocator<R1, C1> + Allocator<C1> + Allocator<R1>,
+    {
+        if a.ncols() > 0 {
+            y.gemv(-1.0, a, b, 1.0);
+        }
+        y
+    }
+
+    fn propagate<N: Dim>(
+        phi: &OMatrix<f64, N, N>,
+        phi_t: &OMatrix<f64, N, N>,
+        p: &OMatrix<f64, N, N>,
+        _p_phit: Option<&OMatrix<f64, N, N>>,
+    ) -> OMatrix<f64, N, N>
+    where
+        DefaultAllocator: Allocator<N, N>,
+    {
+        phi * p * phi_t
+    }
+
+    fn apply_inverse<N: Dim, R: Dim>(
+        chol: &Cholesky<f64, R>,
+        r: &OVector<f64, R>,
+        pct: &OMatrix<f64, N, R>,
+    ) -> ((), OVector<f64, R>, OMatrix<f64, N, R>)
+    where
+        DefaultAllocator: Allocator<R, R> + Allocator<R> + Allocator<N, R> + Allocator<R, N>,
+    {
+        // K = P⁻ Cᵀ S⁻¹, from Kᵀ = S⁻¹ (C P⁻).
+        ((), chol.solve(r), chol.solve(&pct.transpose()).transpose())
+    }
+
+    fn joseph<N: Dim, M: Dim, R: Dim>(
+        p: &OMatrix<f64, N, N>,
+        inn: &Innovation<N, R, Self>,
+        h: &Observation<'_, N, M, R>,
+    ) -> OMatrix<f64, N, N>
+    where
+        DefaultAllocator: FilterAlloc<N, M, R>,
+    {
+        let n = p.shape_generic().0;
+        let ikc = OMatrix::<f64, N, N>::identity_generic(n, n) - &inn.gain * h.c;
+        &ikc * p * ikc.transpose() + &inn.gain * h.noise * inn.gain.transpose()
+    }
+}
+
+impl<const FMA: bool> Form for Fast<FMA> {
+    type Inverse<R: Dim>
+        = OMatrix<f64, R, R>
+    where
+        DefaultAllocator: Allocator<R, R>;
+
+    #[inline(always)]
+    fn mul<R1: Dim, C1: Dim, C2: Dim>(
+        a: &OMatrix<f64, R1, C1>,
+        b: &OMatrix<f64, C1, C2>,
+    ) -> OMatrix<f64, R1, C2>
+    where
+        DefaultAllocator: Allocator<R1, C1> + Allocator<C1, C2> + Allocator<R1, C2>,
+    {
+        kernel::mul::<FMA, _, _, _>(a, b)
+    }
+
+    #[inline(always)]
+    fn add_mul<R1: Dim, C1: Dim>(
+        y: OVector<f64, R1>,
+        a: &OMatrix<f64, R1, C1>,
+        b: &OVector<f64, C1>,
+    ) -> OVector<f64, R1>
+    where
+        DefaultAllocator: Allocator<R1, C1> + Allocator<C1> + Allocator<R1>,
+    {
+        y + Self::mul(a, b)
+    }
+
+    #[inline(always)]
+    fn sub_mul<R1: Dim, C1: Dim>(
+        y: OVector<f64, R1>,
+        a: &OMatrix<f64, R1, C1>,
+        b: &OVector<f64, C1>,
+    ) -> OVector<f64, R1>
+    where
+        DefaultAllocator: Allocator<R1, C1> + Allocator<C1> + Allocator<R1>,
+    {
+        y - Self::mul(a, b)
+    }
+
+    #[inline(always)]
+    fn propagate<N: Dim>(
+        phi: &OMatrix<f64, N, N>,
+        phi_t: &OMatrix<f64, N, N>,
+        p: &OMatrix<f64, N, N>,
+        p_phit: Option<&OMatrix<f64, N, N>>,
+    ) -> OMatrix<f64, N, N>
+    where
+        DefaultAllocator: Allocator<N, N>,
+    {
+        match p_phit {
+            Some(p_phit) => Self::mul(phi, p_phit),
+            None => Self::mul(phi, &Self::mul(p, phi_t)),
+        }
+    }
+
+    #[inline(always)]
+    fn apply_inverse<N: Dim, R: Dim>(
+        chol: &Cholesky<f64, R>,
+        r: &OVector<f64, R>,
+        pct: &OMatrix<f64, N, R>,
+    ) -> (OMatrix<f64, R, R>, OVector<f64, R>, OMatrix<f64, N, R>)
+    where
+        DefaultAllocator: Allocator<R, R> + Allocator<R> + Allocator<N, R> + Allocator<R, N>,
+    {
+        // S⁻¹ once (R × R): every solve of the pass becomes a small product.
+        let s_inv = kernel::spd_inverse(chol.l_dirty());
+        let s_inv_r = Self::mul(&s_inv, r);
+        let gain = Self::mul(pct, &s_inv);
+        (s_inv, s_inv_r, gain)
+    }
+
+    #[inline(always)]
+    fn joseph<N: Dim, M: Dim, R: Dim>(
+        p: &OMatrix<f64, N, N>,
+        inn: &Innovation<N, R, Self>,
+        h: &Observation<'_, N, M, R>,
+    ) -> OMatrix<f64, N, N>
+    where
+        DefaultAllocator: FilterAlloc<N, M, R>,
+    {
+        kernel::joseph::<FMA, _, _>(p, &inn.pct, h.ct, h.noise, &inn.gain)
+    }
+}
+
+/// The storage a step with n states, m inputs and r outputs needs (every matrix and vector
+/// shape of the filter and its sensitivities), as one bound.
+pub trait FilterAlloc<N: Dim, M: Dim, R: Dim>:
+    Allocator<N, N>
+    + Allocator<N>
+    + Allocator<N, M>
+    + Allocator<N, R>
+    + Allocator<R, N>
+    + Allocator<R, M>
+    + Allocator<R, R>
+    + Allocator<R>
+    + Allocator<M>
+{
+}
+
+impl<N: Dim, M: Dim, R: Dim, A> FilterAlloc<N, M, R> for A where
+    A: Allocator<N, N>
+        + Allocator<N>
+        + Allocator<N, M>
+        + Allocator<N, R>
+        + Allocator<R, N>
+        + Allocator<R, M>
+        + Allocator<R, R>
+        + Allocator<R>
+        + Allocator<M>
+{
+}
+
+/// One sampling interval's transition: Φ (and Φᵀ), Γ, Λ (first-order hold) and Qd.
+#[derive(Debug, Clone, Copy)]
+pub struct Transition<'a, N: Dim, M: Dim>
+where
+    DefaultAllocator: Allocator<N, N> + Allocator<N, M>,
+{
+    /// Φ.
+    pub phi: &'a OMatrix<f64, N, N>,
+    /// Φᵀ.
+    pub phi_t: &'a OMatrix<f64, N, N>,
+    /// Γ.
+    pub gamma: &'a OMatrix<f64, N, M>,
+    /// Λ.
+    pub lambda: &'a OMatrix<f64, N, M>,
+    /// Qd.
+    pub qd: &'a OMatrix<f64, N, N>,
+}
+
+/// The measurement model y = C x + D u + v, v ~ N(0, R) (and Cᵀ).
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a, N: Dim, M: Dim, R: Dim>
+where
+    DefaultAllocator: Allocator<R, N> + Allocator<N, R> + Allocator<R, M> + Allocator<R, R>,
+{
+    /// C.
+    pub c: &'a OMatrix<f64, R, N>,
+    /// Cᵀ.
+    pub ct: &'a OMatrix<f64, N, R>,
+    /// D.
+    pub d: &'a OMatrix<f64, R, M>,
+    /// R.
+    pub noise: &'a OMatrix<f64, R, R>,
+}
+
+/// One measurement as the update met it: the innovation, the factor of its covariance and what
+/// the update (and a sensitivity pass) goes on with.
+pub struct Innovation<N: Dim, R: Dim, F: Form>
+where
+    DefaultAllocator: Allocator<R> + Allocator<N, R> + Allocator<R, R>,
+{
+    /// The innovation r = y − C x⁻ − D u.
+    pub r: OVector<f64, R>,
+    /// P⁻ Cᵀ.
+    pub pct: OMatrix<f64, N, R>,
+    /// The Cholesky factor of S = C P⁻ Cᵀ + R.
+    pub chol: Cholesky<f64, R>,
+    /// S⁻¹ where the form forms it.
+    pub s_inv: F::Inverse<R>,
+    /// S⁻¹ r.
+    pub s_inv_r: OVector<f64, R>,
+    /// The gain K = P⁻ Cᵀ S⁻¹.
+    pub gain: OMatrix<f64, N, R>,
+    /// This sample's NLL term ½ rᵀ S⁻¹ r + ½ ln det S + (r/2) ln 2π.
+    pub nll: f64,
+}
+
+/// Time update x⁻ = Φ x + Γ u (+ Λ (u_next − u) under a first-order hold, `du` = u_next − u),
+/// P⁻ = Φ P Φᵀ + Qd symmetrised, in place; `p_phit` as in [`Form::propagate`].
+#[inline(always)]
+pub fn time_update<F: Form, N: Dim, M: Dim>(
+    x: &mut OVector<f64, N>,
+    p: &mut OMatrix<f64, N, N>,
+    t: &Transition<'_, N, M>,
+    u: &OVector<f64, M>,
+    du: Option<&OVector<f64, M>>,
+    p_phit: Option<&OMatrix<f64, N, N>>,
+) where
+    DefaultAllocator: Allocator<N, N> + Allocator<N> + Allocator<N, M> + Allocator<M>,
+{
+    let mut mean = F::add_mul(F::mul(t.phi, x), t.gamma, u);
+    if let Some(du) = du {
+        mean = F::add_mul(mean, t.lambda, du);
+    }
+    let mut cov = F::propagate(t.phi, t.phi_t, p, p_phit) + t.qd;
+    symmetrise(&mut cov);
+    *x = mean;
+    *p = cov;
+}
+
+/// The first half of the measurement update: the innovation of y (input u) against the
+/// prediction (x⁻, P⁻), the Cholesky factor of its covariance, the gain and the NLL term.
+#[inline(always)]
+pub fn measure<F: Form, N: Dim, M: Dim, R: Dim>(
+    x: &OVector<f64, N>,
+    p: &OMatrix<f64, N, N>,
+    h: &Observation<'_, N, M, R>,
+    y: OVector<f64, R>,
+    u: &OVector<f64, M>,
+) -> Result<Innovation<N, R, F>, FilterError>
+where
+    DefaultAllocator: FilterAlloc<N, M, R>,
+{
+    let r = F::sub_mul(y - F::mul(h.c, x), h.d, u);
+    let pct = F::mul(p, h.ct);
+    let s = F::mul(h.c, &pct) + h.noise;
+    let chol = s.cholesky().ok_or(FilterError::NotPositiveDefinite)?;
+    let (s_inv, s_inv_r, gain) = F::apply_inverse(&chol, &r, &pct);
+    // A non-finite innovation makes rᵀ S⁻¹ r, and so the term, non-finite.
+    let nll = innovation_nll(
+        r.dot(&s_inv_r),
+        chol.l_dirty().diagonal().iter().copied(),
+        r.len(),
+    );
+    if !nll.is_finite() {
+        return Err(FilterError::NonFinite);
+    }
+    Ok(Innovation {
+        r,
+        pct,
+        chol,
+        s_inv,
+        s_inv_r,
+        gain,
+        nll,
+    })
+}
+
+/// The second half of the measurement update, in place: x = x⁻ + K r and P by the Joseph form,
+/// symmetrised.
+#[inline(always)]
+pub fn correct<F: Form, N: Dim, M: Dim, R: Dim>(
+    x: &mut OVector<f64, N>,
+    p: &mut OMatrix<f64, N, N>,
+    inn: &Innovation<N, R, F>,
+    h: &Observation<'_, N, M, R>,
+) where
+    DefaultAllocator: FilterAlloc<N, M, R>,
+{
+    *x += F::mul(&inn.gain, &inn.r);
+    let mut cov = F::joseph(p, inn, h);
+    symmetrise(&mut cov);
+    *p = cov;
+}
+
 /// Time update: x⁻ = Φ x + Γ u, P⁻ = Φ P Φᵀ + Qd (symmetrised), in place.
 pub fn predict(state: &mut Gaussian, d: &Discrete, u: &[f64]) {
-    let mut x = &d.phi * &state.x;
-    if !u.is_empty() {
-        x.gemv(1.0, &d.gamma, &DVector::from_column_slice(u), 1.0);
-    }
-    state.x = x;
-    let mut p = &d.phi * &state.p * d.phi.transpose() + &d.qd;
-    symmetrise(&mut p);
-    state.p = p;
+    predict_hold(state, d, Hold::Zoh, u, u);
 }
 
 /// Time update with a first-order hold: x⁻ = Φ x + Γ u_prev + Λ (u_next − u_prev).
 pub fn predict_foh(state: &mut Gaussian, d: &Discrete, u_prev: &[f64], u_next: &[f64]) {
-    predict(state, d, u_prev);
-    if !u_prev.is_empty() {
-        let du = DVector::from_column_slice(u_next) - DVector::from_column_slice(u_prev);
-        state.x.gemv(1.0, &d.lambda, &du, 1.0);
-    }
+    predict_hold(state, d, Hold::Foh, u_prev, u_next);
 }
 
-/// Time update under the given input hold; `u_next` is the input at the step's end.
+/// Time update under the given input hold; `u_next` is the input at the step's end. The
+/// [`Reference`] form of [`time_update`].
 pub fn predict_hold(
     state: &mut Gaussian,
     d: &Discrete,
-    hold: crate::discretize::Hold,
+    hold: Hold,
     u_prev: &[f64],
     u_next: &[f64],
 ) {
-    match hold {
-        crate::discretize::Hold::Zoh => predict(state, d, u_prev),
-        crate::discretize::Hold::Foh => predict_foh(state, d, u_prev, u_next),
-    }
+    let u = DVector::from_column_slice(u_prev);
+    let du = (hold == Hold::Foh).then(|| DVector::from_column_slice(u_next) - &u);
+    let phi_t = d.phi.transpose();
+    let t = Transition {
+        phi: &d.phi,
+        phi_t: &phi_t,
+        gamma: &d.gamma,
+        lambda: &d.lambda,
+        qd: &d.qd,
+    };
+    time_update::<Reference, _, _>(&mut state.x, &mut state.p, &t, &u, du.as_ref(), None);
 }
 
-/// Measurement update with y = C x + D u + v, v ~ N(0, R), in place; returns the NLL term.
+/// Measurement update with y = C x + D u + v, v ~ N(0, R), in place; returns the NLL term. The
+/// [`Reference`] form of [`measure`] and [`correct`].
 pub fn update(
     state: &mut Gaussian,
     sys: &SystemMatrices,
     y: &[f64],
     u: &[f64],
 ) -> Result<UpdateTerm, FilterError> {
-    let r_dim = y.len();
-    // Innovation r = y − C x⁻ − D u.
-    let mut innovation = DVector::from_column_slice(y) - &sys.c * &state.x;
-    if !u.is_empty() {
-        innovation.gemv(-1.0, &sys.d, &DVector::from_column_slice(u), 1.0);
-    }
-    if !innovation.iter().all(|v| v.is_finite()) {
-        return Err(FilterError::NonFinite);
-    }
-    let pct = &state.p * sys.c.transpose(); // P⁻ Cᵀ, n×r
-    let s = &sys.c * &pct + &sys.r;
-    let chol = s
-        .clone()
-        .cholesky()
-        .ok_or(FilterError::NotPositiveDefinite)?;
-    let s_inv_r = chol.solve(&innovation);
-    let nll = innovation_nll(
-        innovation.dot(&s_inv_r),
-        chol.l_dirty().diagonal().iter().copied(),
-        r_dim,
-    );
-    if !nll.is_finite() {
-        return Err(FilterError::NonFinite);
-    }
-    // K = P⁻ Cᵀ S⁻¹, from Kᵀ = S⁻¹ (C P⁻).
-    let k = chol.solve(&pct.transpose()).transpose();
-    state.x += &k * innovation;
-    let n = state.x.len();
-    let ikc = DMatrix::identity(n, n) - &k * &sys.c;
-    let mut p = &ikc * &state.p * ikc.transpose() + &k * &sys.r * k.transpose();
-    symmetrise(&mut p);
-    state.p = p;
-    Ok(UpdateTerm { nll })
+    let ct = sys.c.transpose();
+    let h = Observation {
+        c: &sys.c,
+        ct: &ct,
+        d: &sys.d,
+        noise: &sys.r,
+    };
+    let inn = measure::<Reference, _, _, _>(
+        &state.x,
+        &state.p,
+        &h,
+        DVector::from_column_slice(y),
+        &DVector::from_column_slice(u),
+    )?;
+    correct(&mut state.x, &mut state.p, &inn, &h);
+    Ok(UpdateTerm { nll: inn.nll })
 }
 
 /// Replaces P by (P + Pᵀ)/2.
-pub fn symmetrise(p: &mut DMatrix<f64>) {
+#[inline(always)]
+pub fn symmetrise<N: Dim>(p: &mut OMatrix<f64, N, N>)
+where
+    DefaultAllocator: Allocator<N, N>,
+{
     let n = p.nrows();
     for i in 0..n {
         for j in 0..i {

@@ -17,8 +17,16 @@
 //! - [`model`]: model files as data — matrices whose entries are numbers or expressions, their
 //!   values and symbolic derivatives at a parameter point, parameter domains and transforms;
 //! - [`discretize`]: exact discretisation Φ, Γ, Qd per sampling interval, cached per dt;
-//! - [`filter`]: the predict and update steps on a [`filter::Gaussian`] (Cholesky of S, Joseph form);
-//! - [`likelihood`]: the window NLL and its exact gradient (forward sensitivities);
+//! - [`filter`]: the filter step — time update, measurement update (Cholesky of S, Joseph form) —
+//!   written once over nalgebra's dimension types, in the window pass's fast arithmetic and the
+//!   running filter's reference one, and on a heap [`filter::Gaussian`];
+//! - [`kernel`]: the step's small dense products (fused multiply-adds in the AVX2 variant), S⁻¹
+//!   from the Cholesky factor, the factored Joseph product;
+//! - [`pass`]: the window filter pass, the one recursion over a span — with or without the
+//!   parameter sensitivities, its trace, each sample's innovation and factor for callers — on
+//!   stack matrices for the common model sizes, on heap matrices otherwise;
+//! - [`likelihood`]: the window NLL and its exact gradient (the model, its derivatives and the
+//!   discretisations at p, then one [`pass`]);
 //! - [`fit`]: BFGS (argmin) over unconstrained coordinates, standard errors from the Hessian;
 //! - [`smoother`]: the RTS smoother over the window;
 //! - [`detect`]: the fault decision (the paper's threshold rule, Wald, likelihood ratio);
@@ -38,10 +46,10 @@
 //! | paper | what | implemented by |
 //! |---|---|---|
 //! | (1), (10) | the SDE model and the robot joint | [`model::Model`], `config/models/robot-joint.json` |
-//! | (3) time update | x⁻ = Φx + Γu, P⁻ = ΦPΦᵀ + Qd (exact, not the paper's Euler step) | [`discretize::Discretizer`], [`filter::predict`] |
-//! | (3) innovation covariance, gain | S = CP⁻Cᵀ + R, K = P⁻CᵀS⁻¹ | [`filter::update`] |
-//! | (4) measurement update | r = y − Cx⁻ − Du, x = x⁻ + Kr, P (Joseph form) | [`filter::update`] |
-//! | (5) window likelihood | Σ ½rᵀS⁻¹r + ½ ln det S + (r/2) ln 2π | [`likelihood::WindowLikelihood::nll`], gradient [`likelihood::WindowLikelihood::nll_grad`] |
+//! | (3) time update | x⁻ = Φx + Γu, P⁻ = ΦPΦᵀ + Qd (exact, not the paper's Euler step) | [`discretize::Discretizer`], [`filter::time_update`] |
+//! | (3) innovation covariance, gain | S = CP⁻Cᵀ + R, K = P⁻CᵀS⁻¹ | [`filter::measure`] |
+//! | (4) measurement update | r = y − Cx⁻ − Du, x = x⁻ + Kr, P (Joseph form) | [`filter::measure`], [`filter::correct`] (both: [`filter::update`]) |
+//! | (5) window likelihood | Σ ½rᵀS⁻¹r + ½ ln det S + (r/2) ln 2π | [`pass::run`], by [`likelihood::WindowLikelihood::nll`], gradient [`likelihood::WindowLikelihood::nll_grad`] |
 //! | (6) ML estimate | p̂ = argmin NLL (BFGS, warm-started) | [`fit::fit_window`], driven per sample by [`estimator::Estimator::step`] |
 //! | §3.3 fault decision | threshold rule (and calibrated tests) | [`detect::Detector`] |
 //! | (7) Kalman smoother | RTS over the window with p̂ | [`smoother::rts`] |
@@ -65,6 +73,7 @@ pub mod kernel;
 pub mod keys;
 pub mod likelihood;
 pub mod model;
+pub mod pass;
 pub mod sim;
 pub mod smoother;
 pub mod wire;

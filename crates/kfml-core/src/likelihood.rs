@@ -4,68 +4,18 @@
 //! rₖ and Sₖ are the innovations and their covariances of a Kalman filter run with the candidate
 //! p from a window prior. The filter may start before the window (a lead-in, for the `refilter`
 //! prior); only the innovations from `nll_from` on enter the sum.
+//!
+//! [`WindowLikelihood`] holds the model's matrices, their derivatives and the discretisations at
+//! the candidate p; the filter pass itself is [`crate::pass`].
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DMatrix;
 
 use crate::discretize::{dt_key, Discrete, Discretizer, Hold};
-use crate::filter::{self, FilterError, Gaussian};
+use crate::filter::FilterError;
 use crate::model::{Model, SystemMatrices};
+use crate::pass::{self, Outputs, Pass};
 
-/// The samples a window filter runs over, as flat slices (sample-major).
-#[derive(Debug, Clone, Copy)]
-pub struct Span<'a> {
-    /// Sample times t₀ < t₁ < …, seconds.
-    pub t: &'a [f64],
-    /// Inputs in force at each sample time (held until the next sample), len·m.
-    pub u: &'a [f64],
-    /// Measurements, len·r.
-    pub y: &'a [f64],
-    /// Index of the first sample whose innovation enters the NLL (0 = all).
-    pub nll_from: usize,
-}
-
-impl Span<'_> {
-    /// Number of samples.
-    pub fn len(&self) -> usize {
-        self.t.len()
-    }
-    /// Whether the span has no samples.
-    pub fn is_empty(&self) -> bool {
-        self.t.is_empty()
-    }
-}
-
-/// The state the window filter starts from.
-#[derive(Debug, Clone, PartialEq)]
-pub struct WindowPrior {
-    /// The Gaussian the filter starts from.
-    pub state: Gaussian,
-    /// `None`: `state` is already the predicted prior of the span's first sample (no time update
-    /// before it). `Some((t, u))`: `state` is a filtered estimate at time `t`, predicted to the
-    /// first sample with the candidate p and the input `u` in force at `t`.
-    pub predict_from: Option<(f64, DVector<f64>)>,
-}
-
-impl WindowPrior {
-    /// The model's (x0, P0) as the predicted prior of the stream's first sample.
-    pub fn initial(model: &Model) -> Self {
-        WindowPrior {
-            state: Gaussian::new(model.x0.clone(), model.p0.clone()),
-            predict_from: None,
-        }
-    }
-}
-
-/// Everything the filter produced over a span, for the smoother and the published state.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct Trace {
-    /// Predicted estimates x⁻ₖ, P⁻ₖ.
-    pub predicted: Vec<Gaussian>,
-    /// Filtered estimates xₖ, Pₖ.
-    pub filtered: Vec<Gaussian>,
-    /// The transition Φ used to predict sample k from k − 1 (index 0: from the prior).
-    pub phi: Vec<nalgebra::DMatrix<f64>>,
-}
+pub use crate::pass::{Observed, Span, Trace, WindowPrior};
 
 /// Evaluates window NLLs of one model; owns the discretisation cache and scratch space.
 #[derive(Debug, Clone)]
@@ -82,14 +32,10 @@ pub struct WindowLikelihood {
     dsys: Vec<SystemMatrices>,
     /// ∂(Φ, Γ, Qd)/∂pᵢ per distinct dt, parallel to `steps`.
     dsteps: Vec<Vec<Discrete>>,
-    /// No derivatives, parallel to `steps`: what a value-only pass hands the kernel.
-    no_dsteps: Vec<Vec<Discrete>>,
-    /// Sensitivities ∂x/∂pᵢ and ∂P/∂pᵢ of the filter's state.
-    dx: Vec<DVector<f64>>,
-    dp: Vec<DMatrix<f64>>,
     /// How the input moves between samples.
     hold: Hold,
-    /// Use the heap-matrix path even where a stack-sized kernel exists (tests, benchmarks).
+    /// Run the pass on heap matrices even where a stack-sized instantiation exists (tests,
+    /// benchmarks).
     heap_only: bool,
 }
 
@@ -104,16 +50,13 @@ impl WindowLikelihood {
             used: 0,
             dsys: vec![],
             dsteps: vec![],
-            no_dsteps: vec![],
-            dx: vec![],
-            dp: vec![],
             hold: Hold::Zoh,
             heap_only: false,
         }
     }
 
-    /// The same evaluator, always on the heap-matrix path (to test and time the static kernel
-    /// against it).
+    /// The same evaluator, always on the heap-matrix (`Dyn`) instantiation of the pass (to test
+    /// and time the stack-sized one against it).
     pub fn heap_only(mut self) -> Self {
         self.heap_only = true;
         self
@@ -146,14 +89,9 @@ impl WindowLikelihood {
         prior: &WindowPrior,
         span: Span<'_>,
         grad: &mut [f64],
-        mut fisher: Option<&mut DMatrix<f64>>,
+        fisher: Option<&mut DMatrix<f64>>,
     ) -> Result<f64, FilterError> {
-        if let Some(f) = fisher.as_deref_mut() {
-            *f = DMatrix::zeros(p.len(), p.len());
-        }
-        let mut sens: Vec<(DVector<f64>, DMatrix<f64>)> = Vec::new();
         let k = p.len();
-        let (n, m, r) = (model.n(), model.m(), model.r());
         model.matrices_into(p, &mut self.scratch, &mut self.sys);
         if self.dsys.len() != k {
             self.dsys = vec![self.sys.clone(); k];
@@ -161,146 +99,31 @@ impl WindowLikelihood {
         for i in 0..k {
             model.derivatives_into(p, i, &mut self.scratch, &mut self.dsys[i]);
         }
+        // Discretise every distinct interval of the span once, then run the pass.
         self.used = 0;
-        if !self.heap_only {
-            // Discretise every distinct interval of the span once, then run the stack kernel.
-            if let Some((t, _)) = &prior.predict_from {
-                if let Some(&t0) = span.t.first() {
-                    self.discrete_with_derivatives(dt_key(t0 - t), k);
-                }
-            }
-            for w in span.t.windows(2) {
-                self.discrete_with_derivatives(dt_key(w[1] - w[0]), k);
-            }
-            let pass = crate::kernel::Pass {
-                sys: &self.sys,
-                dsys: &self.dsys,
-                steps: &self.steps[..self.used],
-                dsteps: &self.dsteps[..self.used],
-                prior,
-                span,
-                hold: self.hold,
-            };
-            if let Some(res) =
-                crate::kernel::dispatch((n, m, r), &pass, grad, fisher.as_deref_mut(), None)
-            {
-                return res;
+        if let Some((t, _)) = &prior.predict_from {
+            if let Some(&t0) = span.t.first() {
+                self.discrete_with_derivatives(dt_key(t0 - t), k);
             }
         }
-        self.dx = vec![DVector::zeros(n); k];
-        self.dp = vec![DMatrix::zeros(n, n); k];
-        grad.iter_mut().for_each(|g| *g = 0.0);
-        let mut state = prior.state.clone();
-        let mut nll = 0.0;
-        for step in 0..span.len() {
-            let from = if step == 0 {
-                prior.predict_from.as_ref().map(|(t, u)| (*t, u.as_slice()))
-            } else {
-                Some((span.t[step - 1], &span.u[(step - 1) * m..step * m]))
-            };
-            if let Some((t_prev, u_prev)) = from {
-                let key = dt_key(span.t[step] - t_prev);
-                let idx = self.discrete_with_derivatives(key, k);
-                let d = &self.steps[idx].1;
-                let dd = &self.dsteps[idx];
-                let uv = DVector::from_column_slice(u_prev);
-                let u_next = DVector::from_column_slice(&span.u[step * m..(step + 1) * m]);
-                let phi_t = d.phi.transpose();
-                for i in 0..k {
-                    // ∂x⁻ = ∂Φ x + Φ ∂x + ∂Γ u;  ∂P⁻ = ∂Φ P Φᵀ + Φ ∂P Φᵀ + Φ P ∂Φᵀ + ∂Qd.
-                    let mut dxi = &dd[i].phi * &state.x + &d.phi * &self.dx[i];
-                    if m > 0 {
-                        dxi += &dd[i].gamma * &uv;
-                        if self.hold == Hold::Foh {
-                            dxi += &dd[i].lambda * (&u_next - &uv);
-                        }
-                    }
-                    let dphi_p_phit = &dd[i].phi * &state.p * &phi_t;
-                    let mut dpi = &d.phi * &self.dp[i] * &phi_t
-                        + &dphi_p_phit
-                        + dphi_p_phit.transpose()
-                        + &dd[i].qd;
-                    filter::symmetrise(&mut dpi);
-                    self.dx[i] = dxi;
-                    self.dp[i] = dpi;
-                }
-                filter::predict_hold(&mut state, d, self.hold, u_prev, u_next.as_slice());
-            }
-            let y = DVector::from_column_slice(&span.y[step * r..(step + 1) * r]);
-            let u = DVector::from_column_slice(&span.u[step * m..(step + 1) * m]);
-            let c = &self.sys.c;
-            let mut innov = &y - c * &state.x;
-            if m > 0 {
-                innov -= &self.sys.d * &u;
-            }
-            let pct = &state.p * c.transpose();
-            let s_mat = c * &pct + &self.sys.r;
-            let chol = s_mat
-                .clone()
-                .cholesky()
-                .ok_or(FilterError::NotPositiveDefinite)?;
-            let s_inv_r = chol.solve(&innov);
-            let term = filter::innovation_nll(
-                innov.dot(&s_inv_r),
-                chol.l_dirty().diagonal().iter().copied(),
-                r,
-            );
-            if !term.is_finite() {
-                return Err(FilterError::NonFinite);
-            }
-            let gain = chol.solve(&pct.transpose()).transpose(); // K = P⁻Cᵀ S⁻¹
-            let counts = step >= span.nll_from;
-            sens.clear();
-            for i in 0..k {
-                let ds = &self.dsys[i];
-                // ∂r = −∂C x − C ∂x − ∂D u;  ∂S = ∂C P Cᵀ + C ∂P Cᵀ + C P ∂Cᵀ + ∂R.
-                let mut dr = -(&ds.c * &state.x) - c * &self.dx[i];
-                if m > 0 {
-                    dr -= &ds.d * &u;
-                }
-                let dc_pct = &ds.c * &pct;
-                let dsi = &dc_pct + dc_pct.transpose() + c * &self.dp[i] * c.transpose() + &ds.r;
-                if counts {
-                    // ∂(½ rᵀS⁻¹r + ½ ln det S) = (S⁻¹r)ᵀ∂r − ½ (S⁻¹r)ᵀ ∂S (S⁻¹r) + ½ tr(S⁻¹ ∂S).
-                    let tr = chol.solve(&dsi).trace();
-                    grad[i] += s_inv_r.dot(&dr) - 0.5 * s_inv_r.dot(&(&dsi * &s_inv_r)) + 0.5 * tr;
-                    if fisher.is_some() {
-                        sens.push((dr.clone(), dsi.clone()));
-                    }
-                }
-                // ∂K = (∂P Cᵀ + P ∂Cᵀ − K ∂S) S⁻¹.
-                let rhs = &self.dp[i] * c.transpose() + &state.p * ds.c.transpose() - &gain * &dsi;
-                let dk = chol.solve(&rhs.transpose()).transpose();
-                // ∂x⁺ = ∂x + ∂K r + K ∂r;  ∂P⁺ = ∂P − ∂K S Kᵀ − K ∂S Kᵀ − K S ∂Kᵀ.
-                self.dx[i] += &dk * &innov + &gain * &dr;
-                let dk_s_kt = &dk * &s_mat * gain.transpose();
-                let mut dpi =
-                    &self.dp[i] - &dk_s_kt - dk_s_kt.transpose() - &gain * &dsi * gain.transpose();
-                filter::symmetrise(&mut dpi);
-                self.dp[i] = dpi;
-            }
-            if counts {
-                nll += term;
-                if let Some(f) = fisher.as_deref_mut() {
-                    let s_inv: Vec<(DVector<f64>, DMatrix<f64>)> = sens
-                        .iter()
-                        .map(|(dr, ds)| (chol.solve(dr), chol.solve(ds)))
-                        .collect();
-                    for i in 0..k {
-                        for j in 0..=i {
-                            let v = sens[i].0.dot(&s_inv[j].0)
-                                + 0.5 * (&s_inv[i].1 * &s_inv[j].1).trace();
-                            f[(i, j)] += v;
-                            if i != j {
-                                f[(j, i)] += v;
-                            }
-                        }
-                    }
-                }
-            }
-            filter::update(&mut state, &self.sys, y.as_slice(), u.as_slice())?;
+        for w in span.t.windows(2) {
+            self.discrete_with_derivatives(dt_key(w[1] - w[0]), k);
         }
-        Ok(nll)
+        let pass = Pass {
+            sys: &self.sys,
+            dsys: &self.dsys,
+            steps: &self.steps[..self.used],
+            dsteps: &self.dsteps[..self.used],
+            prior,
+            span,
+            hold: self.hold,
+        };
+        let out = Outputs {
+            grad,
+            fisher,
+            ..Outputs::default()
+        };
+        pass::run(&pass, out, self.heap_only)
     }
 
     /// Index into `steps`/`dsteps` of the discretisation and its derivatives for `key`.
@@ -349,12 +172,12 @@ impl WindowLikelihood {
         &self.sys
     }
 
-    fn discrete(&mut self, key: i64) -> &Discrete {
-        let i = match self.find(key) {
-            Some(i) => i,
-            None => self.next_slot(key),
-        };
-        &self.steps[i].1
+    /// Discretises the interval `key` at the current p unless it is already among the used
+    /// entries of `steps`.
+    fn discrete(&mut self, key: i64) {
+        if self.find(key).is_none() {
+            self.next_slot(key);
+        }
     }
 
     /// The window NLL at parameter point `p`; fills `trace` when given.
@@ -367,94 +190,70 @@ impl WindowLikelihood {
         p: &[f64],
         prior: &WindowPrior,
         span: Span<'_>,
-        mut trace: Option<&mut Trace>,
+        trace: Option<&mut Trace>,
+    ) -> Result<f64, FilterError> {
+        self.value(model, p, prior, span, trace, None)
+    }
+
+    /// [`WindowLikelihood::nll`], also handing every sample's innovation and the Cholesky
+    /// factor of its covariance to `observe` (in sample order, each after its update
+    /// succeeded), e.g. for standardised innovations ([`Observed::standardised`]).
+    pub fn nll_observed<'a>(
+        &mut self,
+        model: &Model,
+        p: &[f64],
+        prior: &WindowPrior,
+        span: Span<'_>,
+        trace: Option<&'a mut Trace>,
+        observe: &'a mut dyn FnMut(&Observed<'_>),
+    ) -> Result<f64, FilterError> {
+        self.value(model, p, prior, span, trace, Some(observe))
+    }
+
+    /// The value-only pass (no sensitivities).
+    fn value<'a>(
+        &mut self,
+        model: &Model,
+        p: &[f64],
+        prior: &WindowPrior,
+        span: Span<'_>,
+        trace: Option<&'a mut Trace>,
+        observe: Option<&'a mut dyn FnMut(&Observed<'_>)>,
     ) -> Result<f64, FilterError> {
         model.matrices_into(p, &mut self.scratch, &mut self.sys);
         self.used = 0;
-        let m = model.m();
-        let r = model.r();
-        if !self.heap_only {
-            // The value (and trace) alone: the stack kernel with no parameter sensitivities.
-            if let Some((t, _)) = &prior.predict_from {
-                if let Some(&t0) = span.t.first() {
-                    self.discrete(dt_key(t0 - t));
-                }
-            }
-            for w in span.t.windows(2) {
-                self.discrete(dt_key(w[1] - w[0]));
-            }
-            if self.no_dsteps.len() < self.used {
-                self.no_dsteps.resize(self.used, Vec::new());
-            }
-            let pass = crate::kernel::Pass {
-                sys: &self.sys,
-                dsys: &[],
-                steps: &self.steps[..self.used],
-                dsteps: &self.no_dsteps[..self.used],
-                prior,
-                span,
-                hold: self.hold,
-            };
-            if let Some(res) = crate::kernel::dispatch(
-                (model.n(), m, r),
-                &pass,
-                &mut [],
-                None,
-                trace.as_deref_mut(),
-            ) {
-                return res;
+        if let Some((t, _)) = &prior.predict_from {
+            if let Some(&t0) = span.t.first() {
+                self.discrete(dt_key(t0 - t));
             }
         }
-        if let Some(tr) = trace.as_deref_mut() {
-            tr.predicted.clear();
-            tr.filtered.clear();
-            tr.phi.clear();
+        for w in span.t.windows(2) {
+            self.discrete(dt_key(w[1] - w[0]));
         }
-        let mut state = prior.state.clone();
-        let mut nll = 0.0;
-        for k in 0..span.len() {
-            let from = if k == 0 {
-                prior.predict_from.as_ref().map(|(t, u)| (*t, u.as_slice()))
-            } else {
-                Some((span.t[k - 1], &span.u[(k - 1) * m..k * m]))
-            };
-            if let Some((t_prev, u_prev)) = from {
-                let key = dt_key(span.t[k] - t_prev);
-                let hold = self.hold;
-                let d = self.discrete(key);
-                filter::predict_hold(&mut state, d, hold, u_prev, &span.u[k * m..(k + 1) * m]);
-                if let Some(tr) = trace.as_deref_mut() {
-                    tr.phi.push(d.phi.clone());
-                }
-            } else if let Some(tr) = trace.as_deref_mut() {
-                tr.phi
-                    .push(nalgebra::DMatrix::identity(state.x.len(), state.x.len()));
-            }
-            if let Some(tr) = trace.as_deref_mut() {
-                tr.predicted.push(state.clone());
-            }
-            let term = filter::update(
-                &mut state,
-                &self.sys,
-                &span.y[k * r..(k + 1) * r],
-                &span.u[k * m..(k + 1) * m],
-            )?;
-            if k >= span.nll_from {
-                nll += term.nll;
-            }
-            if let Some(tr) = trace.as_deref_mut() {
-                tr.filtered.push(state.clone());
-            }
-        }
-        Ok(nll)
+        let pass = Pass {
+            sys: &self.sys,
+            dsys: &[],
+            steps: &self.steps[..self.used],
+            dsteps: &[],
+            prior,
+            span,
+            hold: self.hold,
+        };
+        let out = Outputs {
+            trace,
+            observe,
+            ..Outputs::default()
+        };
+        pass::run(&pass, out, self.heap_only)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::Gaussian;
     use crate::testdata::{case_data, json_matrix};
-    use nalgebra::DMatrix;
+    use nalgebra::{DMatrix, DVector};
 
     #[test]
     fn nll_matches_reference_checkpoints() {
@@ -560,47 +359,122 @@ mod tests {
         }
     }
 
+    /// The heap (`Dyn`) instantiation of the pass against the stack one the robot joint runs:
+    /// value, gradient, Fisher information and trace, cases a and b, both holds, from (x0, P0)
+    /// and from a filtered prior. They run the same operations in the same order, so they agree
+    /// bit for bit (the issue asks 1e-9 relative).
     #[test]
-    fn stack_kernel_equals_the_heap_path() {
+    fn the_heap_instantiation_equals_the_stack_one() {
         let model = Model::from_json(crate::testdata::ROBOT, "robot-joint.json").unwrap();
-        let data = case_data("b");
-        for hold in [Hold::Zoh, Hold::Foh] {
+        for (case, hold) in [("a", Hold::Zoh), ("a", Hold::Foh), ("b", Hold::Foh)] {
+            let data = case_data(case);
             let mut fast = WindowLikelihood::new(&model).with_hold(hold);
             let mut heap = WindowLikelihood::new(&model).with_hold(hold).heap_only();
-            let s = 100;
-            let prior = WindowPrior {
-                state: Gaussian::new(
-                    DVector::from_column_slice(&data.x.as_ref().unwrap()[4 * (s - 1)..4 * s]),
-                    DMatrix::identity(4, 4) * 1e-6,
-                ),
-                predict_from: Some((data.t[s - 1], DVector::from_element(1, data.u[s - 1]))),
-            };
-            let span = Span {
-                t: &data.t[s..s + 20],
-                u: &data.u[s..s + 20],
-                y: &data.y[2 * s..2 * (s + 20)],
-                nll_from: 10,
-            };
-            let v1 = fast.nll(&model, &[0.7, 2.0], &prior, span, None).unwrap();
-            let v2 = heap.nll(&model, &[0.7, 2.0], &prior, span, None).unwrap();
-            assert!((v1 - v2).abs() <= 1e-12 * v2.abs(), "{v1} vs {v2}");
-            let (mut g1, mut g2) = ([0.0; 2], [0.0; 2]);
-            let (mut f1, mut f2) = (DMatrix::zeros(2, 2), DMatrix::zeros(2, 2));
-            let a = fast
-                .nll_grad(&model, &[0.7, 2.0], &prior, span, &mut g1, Some(&mut f1))
-                .unwrap();
-            let b = heap
-                .nll_grad(&model, &[0.7, 2.0], &prior, span, &mut g2, Some(&mut f2))
-                .unwrap();
-            assert!((a - b).abs() <= 1e-12 * b.abs(), "{a} vs {b}");
-            for i in 0..2 {
-                assert!(
-                    (g1[i] - g2[i]).abs() <= 1e-9 * g2[i].abs().max(1.0),
-                    "{g1:?} vs {g2:?}"
-                );
+            for s in [0, 100] {
+                let prior = if s == 0 {
+                    WindowPrior::initial(&model)
+                } else {
+                    WindowPrior {
+                        state: Gaussian::new(
+                            DVector::from_column_slice(
+                                &data.x.as_ref().unwrap()[4 * (s - 1)..4 * s],
+                            ),
+                            DMatrix::identity(4, 4) * 1e-6,
+                        ),
+                        predict_from: Some((
+                            data.t[s - 1],
+                            DVector::from_element(1, data.u[s - 1]),
+                        )),
+                    }
+                };
+                let span = Span {
+                    t: &data.t[s..s + 40],
+                    u: &data.u[s..s + 40],
+                    y: &data.y[2 * s..2 * (s + 40)],
+                    nll_from: 10,
+                };
+                for p in [[0.7, 2.0], [1.0, 1.0]] {
+                    let (mut t1, mut t2) = (Trace::default(), Trace::default());
+                    let v1 = fast.nll(&model, &p, &prior, span, Some(&mut t1)).unwrap();
+                    let v2 = heap.nll(&model, &p, &prior, span, Some(&mut t2)).unwrap();
+                    assert_eq!(v1, v2, "case {case} {hold:?} s {s} p {p:?}");
+                    assert_eq!(t1, t2, "case {case} {hold:?} s {s} p {p:?}");
+                    let (mut g1, mut g2) = ([0.0; 2], [0.0; 2]);
+                    let (mut f1, mut f2) = (DMatrix::zeros(2, 2), DMatrix::zeros(2, 2));
+                    let a = fast
+                        .nll_grad(&model, &p, &prior, span, &mut g1, Some(&mut f1))
+                        .unwrap();
+                    let b = heap
+                        .nll_grad(&model, &p, &prior, span, &mut g2, Some(&mut f2))
+                        .unwrap();
+                    assert_eq!((a, g1), (b, g2), "case {case} {hold:?} s {s} p {p:?}");
+                    assert_eq!(f1, f2, "case {case} {hold:?} s {s} p {p:?}");
+                    assert_eq!(a, v1);
+                }
             }
-            assert!((&f1 - &f2).amax() <= 1e-9 * f2.amax(), "{f1} vs {f2}");
         }
+    }
+
+    /// The observer sees every sample once, in order, with the innovation and factor whose terms
+    /// sum to the NLL; the standardised innovations reproduce ½ rᵀ S⁻¹ r, and the heap
+    /// instantiation hands over the same values.
+    #[test]
+    fn the_observer_sees_every_innovation_and_its_factor() {
+        let model = Model::from_json(crate::testdata::ROBOT, "robot-joint.json").unwrap();
+        let data = case_data("a");
+        let span = Span {
+            t: &data.t[..30],
+            u: &data.u[..30],
+            y: &data.y[..60],
+            nll_from: 5,
+        };
+        let prior = WindowPrior::initial(&model);
+        let mut runs = Vec::new();
+        for heap_only in [false, true] {
+            let mut lik = WindowLikelihood::new(&model);
+            if heap_only {
+                lik = lik.heap_only();
+            }
+            let mut seen = Vec::new();
+            let mut observe = |o: &Observed<'_>| {
+                seen.push((
+                    o.sample,
+                    o.in_nll,
+                    o.innovation.to_vec(),
+                    o.factor.to_vec(),
+                    o.nll,
+                ));
+                let e = o.standardised();
+                let half_mahalanobis = 0.5 * e.iter().map(|v| v * v).sum::<f64>();
+                let half_ln_det = o.factor[0].ln() + o.factor[3].ln();
+                let term = half_mahalanobis + half_ln_det + crate::filter::LN_2PI;
+                assert!(
+                    (term - o.nll).abs() <= 1e-12 * o.nll.abs(),
+                    "{term} vs {}",
+                    o.nll
+                );
+                assert_eq!(o.factor[2], 0.0, "zero above the diagonal");
+            };
+            let nll = lik
+                .nll_observed(&model, &[1.0, 1.0], &prior, span, None, &mut observe)
+                .unwrap();
+            assert_eq!(
+                nll,
+                lik.nll(&model, &[1.0, 1.0], &prior, span, None).unwrap()
+            );
+            assert_eq!(seen.len(), 30);
+            let mut sum = 0.0;
+            for (k, (sample, in_nll, r, l, term)) in seen.iter().enumerate() {
+                assert_eq!((*sample, *in_nll), (k, k >= 5));
+                assert_eq!((r.len(), l.len()), (2, 4));
+                if *in_nll {
+                    sum += term;
+                }
+            }
+            assert_eq!(sum, nll);
+            runs.push(seen);
+        }
+        assert_eq!(runs[0], runs[1]);
     }
 
     #[test]

@@ -7,8 +7,8 @@
 use nalgebra::allocator::Allocator;
 use nalgebra::{Const, DMatrix, DVector, DefaultAllocator, Dim, Dyn, OMatrix, OVector};
 
-use crate::filter::Gaussian;
-use crate::likelihood::Trace;
+use crate::filter::{symmetrise, Gaussian};
+use crate::pass::Trace;
 
 /// Smoothed estimates of the trace's samples `from..` (all of them for `from = 0`).
 ///
@@ -93,14 +93,7 @@ where
         let p = ps.as_ref().map(|ps| {
             let l = chol.solve(&(&phi * &fp)).transpose();
             let mut p = &fp + &l * (ps - mat(&pred.p)) * l.transpose();
-            let nn = p.nrows();
-            for a in 0..nn {
-                for b in 0..a {
-                    let v = 0.5 * (p[(a, b)] + p[(b, a)]);
-                    p[(a, b)] = v;
-                    p[(b, a)] = v;
-                }
-            }
+            symmetrise(&mut p);
             p
         });
         visit(k - from, x.as_slice(), p.as_ref().map(|p| p.as_slice()));
