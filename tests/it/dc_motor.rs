@@ -151,13 +151,15 @@ fn walk_through_check_simulate_fit_report() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn walk_through_serve_and_sim_publisher() {
     let model = repo(MODEL);
+    // Built (on first use) before anything with a timeout starts.
+    let sim = sim_publisher_bin();
     let mut daemon = DaemonProc::spawn(&["--model", path(&model), "--window", "50"]);
     let session = connect(daemon.port).await;
     let (_sub, got) = collect(&session, "kfml/motor/estimate").await;
     wait_ready(&session, Duration::from_secs(10)).await;
     let port = daemon.port;
     let out = tokio::task::spawn_blocking(move || {
-        Command::new(sim_publisher_bin())
+        Command::new(sim)
             .arg("--scenario")
             .arg(repo(SCENARIO))
             .args(["--stream", "motor", "--seed", "1"])

@@ -70,6 +70,8 @@ fn python() -> PathBuf {
 #[test]
 fn watch_py_sees_every_estimate_and_the_fault() {
     let py = python();
+    // Built (on first use) before anything with a timeout starts.
+    let sim = sim_publisher_bin();
     let mut daemon = DaemonProc::spawn(&[]);
     let dir = std::env::temp_dir().join(format!("kfml-py-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -117,7 +119,7 @@ fn watch_py_sees_every_estimate_and_the_fault() {
         s
     });
 
-    let out = Command::new(sim_publisher_bin())
+    let out = Command::new(&sim)
         .arg("--scenario")
         .arg(repo("config/scenarios/case-a.json"))
         .args([

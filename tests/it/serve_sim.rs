@@ -44,6 +44,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// 1.2 s of t = 10 s and never before, θ̂ settles near the truth, status counts 315.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn case_a_over_two_processes() {
+    // Built (on first use) before the clock starts.
+    sim_publisher_bin();
     let started = Instant::now();
     let mut daemon = DaemonProc::spawn(&[]);
     let session = connect(daemon.port).await;
@@ -131,6 +133,8 @@ async fn case_a_over_two_processes() {
 /// Two streams at once: each stream's estimates equal its own clean in-process run.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_streams_do_not_interfere() {
+    // Built (on first use) before the clock starts.
+    sim_publisher_bin();
     let started = Instant::now();
     let mut daemon = DaemonProc::spawn(&[]);
     let session = connect(daemon.port).await;
