@@ -29,6 +29,7 @@
 //!   discretisations at p, then one [`pass`]);
 //! - [`fit`]: BFGS (argmin) over unconstrained coordinates, standard errors from the Hessian;
 //! - [`smoother`]: the RTS smoother over the window;
+//! - [`adequacy`]: whether the model at p̂ explains the window (NIS and whiteness tests);
 //! - [`detect`]: the fault decision (the paper's threshold rule, Wald, likelihood ratio);
 //! - [`estimator`]: one stream — window, running filter, window prior, warm start → [`wire::Estimate`];
 //! - [`monitor`]: the stream's outputs as values — estimates with their `seq` and fault events;
@@ -65,6 +66,7 @@
 // evaluation), and index loops over matrix dimensions read like the equations they implement.
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
 
+pub mod adequacy;
 pub mod data;
 pub mod detect;
 pub mod discretize;

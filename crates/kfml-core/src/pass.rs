@@ -101,9 +101,18 @@ impl Observed<'_> {
     /// The standardised innovation L⁻¹ r (independent standard normal components under the
     /// model), by forward substitution.
     pub fn standardised(&self) -> Vec<f64> {
+        let mut e = Vec::with_capacity(self.innovation.len());
+        self.push_standardised(&mut e);
+        e
+    }
+
+    /// [`Observed::standardised`] appended to `out` (no allocation once `out` has room).
+    pub fn push_standardised(&self, out: &mut Vec<f64>) {
         let r = self.innovation.len();
         let l = |i: usize, j: usize| self.factor[j * r + i];
-        let mut e = self.innovation.to_vec();
+        let start = out.len();
+        out.extend_from_slice(self.innovation);
+        let e = &mut out[start..];
         for i in 0..r {
             let mut v = e[i];
             for j in 0..i {
@@ -111,7 +120,6 @@ impl Observed<'_> {
             }
             e[i] = v / l(i, i);
         }
-        e
     }
 }
 
