@@ -26,7 +26,7 @@ use kfml_core::estimator::EstimatorConfig;
 use kfml_core::model::Model;
 use kfml_core::sim::Scenario;
 use kfml_core::wire::Estimate;
-use kfml_io::files::load_scenario;
+use kfml_io::files::{load_scenario, load_truth_model};
 use kfml_io::simpub::{publish, simulate_streams, PublishOptions};
 use kfml_io::zenoh_args::{free_local_port, ZenohArgs};
 
@@ -79,8 +79,10 @@ pub struct DemoOptions {
     pub name: String,
     /// The scenario.
     pub scenario: Scenario,
-    /// Its model.
+    /// Its model (the daemon's).
     pub model: Arc<Model>,
+    /// The model the simulator runs (the scenario's `truth_model`, else `model`).
+    pub truth: Arc<Model>,
     /// Simulation seed.
     pub seed: u64,
     /// Multiple of real time (0: as fast as the daemon keeps up).
@@ -98,10 +100,11 @@ pub struct DemoOptions {
 impl DemoArgs {
     /// Loads the scenario (built in or `--scenario`) and resolves the settings.
     pub fn options(&self) -> Result<DemoOptions> {
-        let (name, scenario, model) = match &self.scenario {
+        let (name, scenario, model, truth) = match &self.scenario {
             Some(path) => {
                 let (s, m) = load_scenario(path)?;
-                (path.display().to_string(), s, m)
+                let truth = load_truth_model(path, &s, &m)?;
+                (path.display().to_string(), s, m, truth)
             }
             None => {
                 let (text, name) = match self.case {
@@ -111,7 +114,7 @@ impl DemoArgs {
                 let model = Arc::new(Model::from_json(MODEL_JSON, "robot-joint.json (built in)")?);
                 let s = Scenario::from_json(text, &format!("{name} (built in)"))?;
                 s.validate(&model)?;
-                (name.to_string(), s, model)
+                (name.to_string(), s, model.clone(), model)
             }
         };
         let estimator = scenario_estimator_config(&scenario, &self.estimator)?;
@@ -127,6 +130,7 @@ impl DemoArgs {
             name,
             scenario,
             model,
+            truth,
             seed: self.seed,
             speed: self.speed,
             in_flight,
@@ -264,7 +268,8 @@ fn write_lines(path: &std::path::Path, lines: impl Iterator<Item = String>) -> R
 /// Runs the demo (see the module docs); prints to stdout.
 pub async fn run(opts: DemoOptions) -> Result<DemoSummary> {
     let model = opts.model.clone();
-    let streams = simulate_streams(&model, &opts.scenario, "robot", opts.seed, 1)?;
+    let truth = opts.truth.clone();
+    let streams = simulate_streams(&truth, &opts.scenario, "robot", opts.seed, 1)?;
     let data = streams[0].data.clone();
     let total = data.len();
     std::fs::create_dir_all(&opts.out)
@@ -338,7 +343,7 @@ pub async fn run(opts: DemoOptions) -> Result<DemoSummary> {
     };
     let published = publish(
         &session,
-        &model,
+        &truth,
         &streams,
         &popts,
         &mut |_, _| {},
@@ -378,13 +383,16 @@ pub async fn run(opts: DemoOptions) -> Result<DemoSummary> {
     let n_truth = write_lines(&opts.out.join("truth.jsonl"), got.truth.into_iter())?;
     let n_faults = write_lines(&opts.out.join("faults.jsonl"), got.faults.into_iter())?;
     let data_path = opts.out.join("data.csv");
-    std::fs::write(&data_path, kfml_core::data::write_csv(&data, &model))
+    std::fs::write(&data_path, kfml_core::data::write_csv(&data, &truth))
         .with_context(|| format!("cannot write {}", data_path.display()))?;
     let estimates: Vec<Estimate> = got.estimates.into_iter().map(|(e, _)| e).collect();
     let figures = crate::report::write_figures(
         &crate::report::ReportInputs {
             estimates: estimates.clone(),
-            truth: crate::report::TruthSeries::from_data(&data, &model),
+            // The true states are the estimator's only when the truth model has its states.
+            truth: (truth.states == model.states)
+                .then(|| crate::report::TruthSeries::from_data(&data, &truth))
+                .flatten(),
             model: Some(model.clone()),
             data: Some(data.clone()),
         },

@@ -6,14 +6,18 @@
 //! expected information at the true parameters (its inverse is the Cramér–Rao bound). A window
 //! is *normal* when it ends before the first fault and *faulty* when it starts at or after the
 //! last one; windows over a change count for detection only. The three decision methods run
-//! over the same fits, so their rows differ only by the decision.
+//! over the same fits, so their rows differ only by the decision. Each window's model-adequacy
+//! tests at p̂ are recorded too: how often each rejects per regime, and per method the windows
+//! whose decision is a `mismatch`. A scenario with a `truth_model` is simulated from that model
+//! and estimated with its `model`.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
 
-use kfml_core::detect::{DetectConfig, Method, WindowEvidence};
+use kfml_core::adequacy::Adequacy;
+use kfml_core::detect::{DetectConfig, FaultKind, Method, WindowEvidence};
 use kfml_core::estimator::{Estimator, EstimatorConfig};
 use kfml_core::model::Model;
 use kfml_core::sim::{simulate, Scenario, SimError};
@@ -33,6 +37,8 @@ struct WindowRecord {
     /// √diag(I⁻¹) at the true parameters.
     crlb_sd: Vec<Option<f64>>,
     p_true: Vec<f64>,
+    /// The model's adequacy at p̂ (None where the fit failed).
+    adequacy: Option<Adequacy>,
 }
 
 /// Accuracy of one parameter in one regime.
@@ -67,6 +73,21 @@ pub struct RegimeAccuracy {
     pub parameters: Vec<ParameterAccuracy>,
 }
 
+/// How often the model-adequacy tests at p̂ reject, in one regime.
+#[derive(Debug, Clone, Serialize)]
+pub struct AdequacyRates {
+    /// `normal` or `faulty`.
+    pub regime: String,
+    /// Windows with an adequacy result (all runs).
+    pub windows: usize,
+    /// Share of them judged inadequate (some test rejects).
+    pub inadequate: f64,
+    /// Share in which the NIS test rejects.
+    pub nis: f64,
+    /// Per output: share in which its whiteness test rejects.
+    pub whiteness: Vec<(String, f64)>,
+}
+
 /// Detection by one method.
 #[derive(Debug, Clone, Serialize)]
 pub struct DetectionRow {
@@ -86,6 +107,10 @@ pub struct DetectionRow {
     pub named_delay_median: Vec<(String, Option<f64>)>,
     /// Per unchanged parameter: share of faulty windows in which it is (wrongly) named.
     pub misnamed_share: Vec<(String, f64)>,
+    /// Share of normal windows whose decision is a `mismatch` fault.
+    pub mismatch_normal: f64,
+    /// Share of faulty windows whose decision is a `mismatch` fault.
+    pub mismatch_faulty: f64,
 }
 
 /// The evaluation's result.
@@ -103,6 +128,8 @@ pub struct EvalReport {
     pub fault_time: Option<f64>,
     /// Accuracy per regime.
     pub accuracy: Vec<RegimeAccuracy>,
+    /// Rejections of the model-adequacy tests per regime.
+    pub adequacy: Vec<AdequacyRates>,
     /// Detection per method.
     pub detection: Vec<DetectionRow>,
     /// Fits that did not converge, all runs.
@@ -122,14 +149,15 @@ pub struct EvalConfig {
     pub threads: usize,
 }
 
-/// Runs one seed and records its windows.
+/// Runs one seed, simulated from `truth` and estimated with `model`, and records its windows.
 fn run_one(
     model: &Arc<Model>,
+    truth: &Model,
     scenario: &Scenario,
     cfg: &EstimatorConfig,
     seed: u64,
 ) -> Result<RunResult, SimError> {
-    let data = simulate(model, scenario, seed)?;
+    let data = simulate(truth, scenario, seed)?;
     let mut est = Estimator::new("eval", model.clone(), cfg.clone());
     let np = model.n_params();
     let nominal = model.nominal();
@@ -160,6 +188,7 @@ fn run_one(
             nll_nominal: est.nll_at(&nominal),
             crlb_sd,
             p_true: truth,
+            adequacy: est.adequacy().cloned(),
         });
     }
     Ok((out, est.failed_fits()))
@@ -188,9 +217,11 @@ pub fn method_label(d: &DetectConfig) -> String {
     }
 }
 
-/// Runs the evaluation; `progress` is called once per finished run.
+/// Runs the evaluation, simulating from `truth` and estimating with `model` (the same model
+/// unless the scenario has a `truth_model`); `progress` is called once per finished run.
 pub fn evaluate(
     model: &Arc<Model>,
+    truth: &Model,
     scenario: &Scenario,
     cfg: &EvalConfig,
     progress: &(dyn Fn() + Sync),
@@ -205,7 +236,7 @@ pub fn evaluate(
                 if i >= cfg.seeds.len() {
                     break;
                 }
-                match run_one(model, scenario, &cfg.estimator, cfg.seeds[i]) {
+                match run_one(model, truth, scenario, &cfg.estimator, cfg.seeds[i]) {
                     Ok(r) => runs.lock().expect("no poisoned lock")[i] = Some(r),
                     Err(e) => *error.lock().expect("no poisoned lock") = Some(e),
                 }
@@ -303,6 +334,37 @@ pub fn evaluate(
         }
     }
 
+    let mut adequacy = vec![];
+    for (regime, select) in [
+        ("normal", &is_normal as &dyn Fn(&WindowRecord) -> bool),
+        ("faulty", &is_faulty),
+    ] {
+        let tested: Vec<&Adequacy> = runs
+            .iter()
+            .flatten()
+            .filter(|w| select(w))
+            .filter_map(|w| w.adequacy.as_ref())
+            .collect();
+        if tested.is_empty() {
+            continue;
+        }
+        let share = |f: &dyn Fn(&Adequacy) -> bool| {
+            tested.iter().filter(|a| f(a)).count() as f64 / tested.len() as f64
+        };
+        adequacy.push(AdequacyRates {
+            regime: regime.into(),
+            windows: tested.len(),
+            inadequate: share(&|a| !a.adequate),
+            nis: share(&|a| a.nis.rejects),
+            whiteness: model
+                .outputs
+                .iter()
+                .enumerate()
+                .map(|(j, name)| (name.clone(), share(&|a| a.whiteness[j].rejects)))
+                .collect(),
+        });
+    }
+
     // Which parameters change at the (first) fault.
     let nominal = model.nominal();
     let changed: Vec<bool> = (0..np)
@@ -319,6 +381,7 @@ pub fn evaluate(
         let (mut delays, mut misses, mut fa, mut n_normal) = (vec![], 0usize, 0usize, 0usize);
         let mut named: Vec<Vec<f64>> = vec![vec![]; np];
         let (mut misnamed, mut n_faulty) = (vec![0usize; np], 0usize);
+        let (mut mismatch_normal, mut mismatch_faulty) = (0usize, 0usize);
         for run in &runs {
             let mut det = cfg.estimator.detector(dcfg.clone(), np);
             let mut first: Option<f64> = None;
@@ -330,11 +393,14 @@ pub fn evaluate(
                     std: &w.std,
                     nominal: &nominal,
                     nll: w.nll_hat.zip(w.nll_nominal),
+                    adequacy: w.adequacy.as_ref(),
                 };
                 let st = det.observe(ev);
+                let mismatch = st.kind == Some(FaultKind::Mismatch);
                 if is_normal(w) {
                     n_normal += 1;
                     fa += st.active as usize;
+                    mismatch_normal += mismatch as usize;
                 }
                 if let Some(tf) = t_first {
                     if w.t >= tf - eps {
@@ -350,6 +416,7 @@ pub fn evaluate(
                 }
                 if is_faulty(w) {
                     n_faulty += 1;
+                    mismatch_faulty += mismatch as usize;
                     for i in 0..np {
                         if !changed[i] && st.deviating[i] {
                             misnamed[i] += 1;
@@ -389,6 +456,8 @@ pub fn evaluate(
                     )
                 })
                 .collect(),
+            mismatch_normal: mismatch_normal as f64 / n_normal.max(1) as f64,
+            mismatch_faulty: mismatch_faulty as f64 / n_faulty.max(1) as f64,
         });
     }
     Ok(EvalReport {
@@ -399,11 +468,15 @@ pub fn evaluate(
         runs: runs.len(),
         window: cfg.estimator.window,
         settings: format!(
-            "prior {}, hold {}, N {}",
-            cfg.estimator.prior, cfg.estimator.hold, cfg.estimator.window
+            "prior {}, hold {}, N {}, alpha_model {}",
+            cfg.estimator.prior,
+            cfg.estimator.hold,
+            cfg.estimator.window,
+            cfg.estimator.detect.alpha_model
         ),
         fault_time: t_first,
         accuracy,
+        adequacy,
         detection,
         failed_fits,
     })
@@ -440,8 +513,31 @@ impl EvalReport {
                 );
             }
         }
-        let _ = writeln!(s, "\n| method | delay median [s] | delay p95 [s] | misses | false alarms / normal window | named (median delay) | wrongly named share |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+        if !self.adequacy.is_empty() {
+            let _ = writeln!(
+                s,
+                "\n| regime | windows | inadequate | NIS rejects | whiteness rejects |"
+            );
+            let _ = writeln!(s, "|---|---|---|---|---|");
+            for a in &self.adequacy {
+                let white: Vec<String> = a
+                    .whiteness
+                    .iter()
+                    .map(|(n, v)| format!("{n} {:.2} %", 100.0 * v))
+                    .collect();
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {:.2} % | {:.2} % | {} |",
+                    a.regime,
+                    a.windows,
+                    100.0 * a.inadequate,
+                    100.0 * a.nis,
+                    white.join(", ")
+                );
+            }
+        }
+        let _ = writeln!(s, "\n| method | delay median [s] | delay p95 [s] | misses | false alarms / normal window | mismatch normal / faulty | named (median delay) | wrongly named share |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
         for d in &self.detection {
             let named: Vec<String> = d
                 .named_delay_median
@@ -455,12 +551,14 @@ impl EvalReport {
                 .collect();
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {:.2} % | {} | {} |",
+                "| {} | {} | {} | {} | {:.2} % | {:.2} % / {:.2} % | {} | {} |",
                 d.method,
                 f(d.delay_median),
                 f(d.delay_p95),
                 d.misses,
                 100.0 * d.false_alarm_rate,
+                100.0 * d.mismatch_normal,
+                100.0 * d.mismatch_faulty,
                 named.join(", "),
                 mis.join(", ")
             );
@@ -494,8 +592,10 @@ pub struct EvalArgs {
 pub struct EvalPlan {
     /// The scenario.
     pub scenario: Scenario,
-    /// Its model.
+    /// Its model (the one the estimator is given).
     pub model: Arc<Model>,
+    /// The model it is simulated from (its `truth_model`, else `model`).
+    pub truth: Arc<Model>,
     /// The estimator settings, the methods compared, the seeds and the threads.
     pub cfg: EvalConfig,
 }
@@ -505,6 +605,7 @@ impl EvalArgs {
     /// flags); an error here is bad usage or a bad file.
     pub fn plan(&self) -> anyhow::Result<EvalPlan> {
         let (scenario, model) = kfml_io::files::load_scenario(&self.scenario)?;
+        let truth = kfml_io::files::load_truth_model(&self.scenario, &scenario, &model)?;
         let estimator = crate::cli::scenario_estimator_config(&scenario, &self.estimator)?;
         let chosen = estimator.detect.clone();
         let mut methods = vec![chosen.clone()];
@@ -528,6 +629,7 @@ impl EvalArgs {
         Ok(EvalPlan {
             scenario,
             model,
+            truth,
             cfg,
         })
     }
@@ -540,6 +642,7 @@ pub fn run_cli(args: &EvalArgs, plan: EvalPlan) -> anyhow::Result<()> {
     let EvalPlan {
         scenario,
         model,
+        truth,
         cfg,
     } = plan;
     let bar = if std::io::stderr().is_terminal() {
@@ -554,7 +657,7 @@ pub fn run_cli(args: &EvalArgs, plan: EvalPlan) -> anyhow::Result<()> {
     } else {
         indicatif::ProgressBar::hidden()
     };
-    let report = evaluate(&model, &scenario, &cfg, &|| bar.inc(1))?;
+    let report = evaluate(&model, &truth, &scenario, &cfg, &|| bar.inc(1))?;
     bar.finish_and_clear();
     print!("{}", report.table());
     let path = args.json.clone().unwrap_or_else(|| {

@@ -14,7 +14,7 @@ use kfml::demo::DemoArgs;
 use kfml_core::estimator::{Estimator, EstimatorConfig};
 use kfml_core::monitor::Monitor;
 use kfml_core::sink::{JsonLines, OutputSink};
-use kfml_io::files::{load_data, load_model, load_scenario};
+use kfml_io::files::{load_data, load_model, load_scenario, load_truth_model};
 
 /// mimalloc instead of the system allocator: a fit allocates ≈ 200 small blocks (the
 /// optimiser's state, the estimate's maps and JSON) on whichever worker thread runs it, and
@@ -161,6 +161,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
             out,
         } => {
             let (sc, model) = usage(load_scenario(&scenario))?;
+            let model = usage(load_truth_model(&scenario, &sc, &model))?;
             let data = kfml_core::sim::simulate(&model, &sc, seed)
                 .map_err(|e| Failure::Runtime(e.into()))?;
             let text = kfml_core::data::write_csv(&data, &model);

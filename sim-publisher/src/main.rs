@@ -15,7 +15,7 @@ use anyhow::{Context, Result};
 use clap::Parser;
 
 use kfml_core::keys::validate_chunk;
-use kfml_io::files::load_scenario;
+use kfml_io::files::{load_scenario, load_truth_model};
 use kfml_io::simpub::{publish, simulate_streams, PublishOptions, SimStream};
 use kfml_io::zenoh_args::ZenohArgs;
 
@@ -97,6 +97,8 @@ fn record(base: &Path, streams: &[SimStream], model: &kfml_core::model::Model) -
 
 async fn run(cli: Cli) -> Result<(), Failure> {
     let (scenario, model) = load_scenario(&cli.scenario).map_err(Failure::Usage)?;
+    // The simulator runs the scenario's truth model when it has one.
+    let model = load_truth_model(&cli.scenario, &scenario, &model).map_err(Failure::Usage)?;
     validate_chunk(&cli.stream).map_err(|r| Failure::Usage(anyhow::anyhow!("--stream: {r}")))?;
     kfml_core::keys::validate_prefix(&cli.prefix)
         .map_err(|r| Failure::Usage(anyhow::anyhow!("--prefix: {r}")))?;

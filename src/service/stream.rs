@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use tracing::{error, warn};
 
+use kfml_core::detect::FaultKind;
 use kfml_core::estimator::{Estimator, SampleError};
 use kfml_core::model::Model;
 use kfml_core::monitor::Monitor;
@@ -49,6 +50,12 @@ pub struct Counts {
     pub window_resets: u64,
     /// Mean wall time of a fit, microseconds (null before the first).
     pub mean_fit_micros: Option<f64>,
+    /// Fitted windows whose model failed the adequacy test at p̂ (`adequacy.adequate` false).
+    #[serde(default)]
+    pub inadequate_windows: u64,
+    /// Estimates whose fault is a model mismatch (`fault.kind` = `mismatch`).
+    #[serde(default)]
+    pub mismatch_windows: u64,
     /// Fault events published.
     pub fault_events: u64,
     /// Estimates or fault events the sink failed to publish.
@@ -92,6 +99,12 @@ pub struct Totals {
     pub skipped_fits: u64,
     /// Fits that failed or did not converge.
     pub failed_fits: u64,
+    /// Fitted windows whose model failed the adequacy test at p̂.
+    #[serde(default)]
+    pub inadequate_windows: u64,
+    /// Estimates whose fault is a model mismatch.
+    #[serde(default)]
+    pub mismatch_windows: u64,
     /// Estimates or fault events the sink failed to publish.
     pub publish_errors: u64,
     /// Streams started over because `t` jumped back.
@@ -109,6 +122,8 @@ impl Totals {
         self.fits += c.fits;
         self.skipped_fits += c.skipped_fits;
         self.failed_fits += c.failed_fits;
+        self.inadequate_windows += c.inadequate_windows;
+        self.mismatch_windows += c.mismatch_windows;
         self.publish_errors += c.publish_errors;
         self.time_resets += c.time_resets;
         self.dropped += c.dropped;
@@ -171,6 +186,8 @@ pub(crate) struct Stats {
     pub failed_fits: u64,
     pub window_resets: u64,
     pub fit_micros: u64,
+    pub inadequate_windows: u64,
+    pub mismatch_windows: u64,
     pub fault_events: u64,
     pub publish_errors: u64,
     pub time_resets: u64,
@@ -346,6 +363,8 @@ impl StreamShared {
             s.failed_fits += estimator.failed_fits() - failed_before;
             s.window_resets += estimator.window_resets() - resets_before;
             s.fault_events += fault_event.is_some() as u64;
+            s.inadequate_windows += estimate.adequacy.as_ref().is_some_and(|a| !a.adequate) as u64;
+            s.mismatch_windows += (estimate.fault.kind == Some(FaultKind::Mismatch)) as u64;
             s.last_estimate = Some(estimate);
         }
         done
@@ -370,6 +389,8 @@ fn counts(s: &Stats) -> Counts {
         failed_fits: s.failed_fits,
         window_resets: s.window_resets,
         mean_fit_micros: (s.fits > 0).then(|| s.fit_micros as f64 / s.fits as f64),
+        inadequate_windows: s.inadequate_windows,
+        mismatch_windows: s.mismatch_windows,
         fault_events: s.fault_events,
         publish_errors: s.publish_errors,
         time_resets: s.time_resets,

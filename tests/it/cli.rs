@@ -73,6 +73,10 @@ fn bad_estimator_settings_are_usage_errors_in_every_command() {
     fit(&["--window", "1"], "--window: 1 is too short");
     fit(&["--max-gap", "nan"], "--max-gap: NaN must be a number ≥ 0");
     fit(&["--inflate", "0.5"], "--inflate");
+    fit(
+        &["--alpha-model", "0.5"],
+        "--alpha-model: 0.5 must be in (0, 0.5)",
+    );
     let eval = |flags: &[&str], what: &str| {
         let mut v = vec!["eval", "--scenario", scenario, "--seeds", "1"];
         v.extend_from_slice(flags);
@@ -88,6 +92,7 @@ fn bad_estimator_settings_are_usage_errors_in_every_command() {
     serve(&["--persistence", "0"], "--persistence");
     serve(&["--alpha=-1"], "--alpha");
     serve(&["--window", "1"], "--window");
+    serve(&["--alpha-model", "0"], "--alpha-model");
 
     // In a file: the file and the key; a bad flag over the file's value is named as the flag.
     let dir = std::env::temp_dir().join(format!("kfml-cli-settings-{}", std::process::id()));
@@ -110,6 +115,16 @@ fn bad_estimator_settings_are_usage_errors_in_every_command() {
     assert_usage_error(
         &["serve", "-c", cfg, "--max-iters", "0"],
         "bad-alpha.json: field estimator.alpha",
+    );
+    let bad_model = dir.join("bad-alpha-model.json");
+    std::fs::write(
+        &bad_model,
+        format!(r#"{{"model": {model:?}, "estimator": {{"alpha_model": 0.6}}}}"#),
+    )
+    .unwrap();
+    assert_usage_error(
+        &["serve", "-c", bad_model.to_str().unwrap()],
+        "bad-alpha-model.json: field estimator.alpha_model: 0.6 must be in (0, 0.5)",
     );
     // A scenario's suggested window is checked like a flag, and named by the scenario file.
     let sc = dir.join("short-window.json");

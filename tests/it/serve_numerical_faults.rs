@@ -53,6 +53,24 @@ async fn overflowing_likelihood_and_a_long_gap_are_counted_and_survived() {
         .count() as u64;
     assert_eq!(c.failed_fits, failed);
     assert!(failed >= 1, "{c:?}");
+    // Windows the model does not explain at p̂, and estimates whose fault is a mismatch.
+    let inadequate = est
+        .iter()
+        .filter(|e| e.adequacy.as_ref().is_some_and(|a| !a.adequate))
+        .count() as u64;
+    let mismatch = est
+        .iter()
+        .filter(|e| e.fault.kind == Some(kfml_core::detect::FaultKind::Mismatch))
+        .count() as u64;
+    assert_eq!(
+        (c.inadequate_windows, c.mismatch_windows),
+        (inadequate, mismatch)
+    );
+    let totals = daemon_status(&session).await.totals;
+    assert_eq!(
+        (totals.inadequate_windows, totals.mismatch_windows),
+        (inadequate, mismatch)
+    );
     // The window restarts after the gap: 1, 2, … samples long, no fit until 30 are in.
     for (i, e) in est[150..179].iter().enumerate() {
         assert_eq!(e.window.len, i + 1);
@@ -65,7 +83,7 @@ async fn overflowing_likelihood_and_a_long_gap_are_counted_and_survived() {
     let want = reference("robot", model.clone(), cfg, &data, &est);
     assert_same_estimates(&est, &want, 1e-9);
     eprintln!(
-        "failed fits {failed}, fits {}, skipped {}",
+        "failed fits {failed}, fits {}, skipped {}, inadequate {inadequate}, mismatch {mismatch}",
         c.fits, c.skipped_fits
     );
 

@@ -10,12 +10,20 @@
 //!   fault; while it is raised, the parameters are named by a second-stage Wald test at
 //!   `alpha_name` (the largest |z| when none passes), so a deterministic fault (θ) and a noise
 //!   fault (σ) are told apart without naming anything on a normal window.
+//!
+//! Besides the method's test, every window's model adequacy at p̂ ([`crate::adequacy`]) takes
+//! part: a window that the model fails to explain is a `mismatch` ([`judged_mismatch`]), with a
+//! flag of its own under the same persistence. While the mismatch flag is active the stream's
+//! fault is active with [`FaultKind::Mismatch`] and names no parameter; otherwise a fault raised
+//! by the method's test is [`FaultKind::Parameter`] and names its parameters as before.
 
 use std::collections::VecDeque;
 use std::fmt;
 use std::str::FromStr;
 
 use statrs::distribution::{ChiSquared, ContinuousCDF, Normal};
+
+use crate::adequacy::{Adequacy, DEFAULT_ALPHA_MODEL};
 
 /// Which test decides that a parameter deviates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -68,6 +76,8 @@ pub struct DetectConfig {
     pub alpha_name: f64,
     /// Consecutive windows a test must fire (or be quiet) to raise (or clear) a flag.
     pub persistence: usize,
+    /// Level of each model-adequacy test at p̂ (NIS, whiteness per output).
+    pub alpha_model: f64,
 }
 
 impl Default for DetectConfig {
@@ -78,7 +88,27 @@ impl Default for DetectConfig {
             alpha: 1e-3,
             alpha_name: 0.01,
             persistence: 1,
+            alpha_model: DEFAULT_ALPHA_MODEL,
         }
+    }
+}
+
+/// What kind of fault is active.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FaultKind {
+    /// Parameters deviate from nominal while the model at p̂ explains the data.
+    Parameter,
+    /// The model at p̂ does not explain the data (no parameter is named).
+    Mismatch,
+}
+
+impl fmt::Display for FaultKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            FaultKind::Parameter => "parameter",
+            FaultKind::Mismatch => "mismatch",
+        })
     }
 }
 
@@ -95,6 +125,16 @@ pub struct WindowEvidence<'a> {
     pub nominal: &'a [f64],
     /// NLL at p̂ and at the nominal point, when the method needs them.
     pub nll: Option<(f64, f64)>,
+    /// The model's adequacy at p̂ on this window (`None`: not tested).
+    pub adequacy: Option<&'a Adequacy>,
+}
+
+/// **The mismatch rule**: whether a window is reported as a model mismatch rather than as a
+/// parameter fault. Today: the model at p̂ fails the adequacy test. This is the one place of the
+/// rule: an alternative explanation of an inadequate window — a parameter change inside it,
+/// which no constant p̂ fits either — is to be weighed here, from further fields of `ev`.
+pub fn judged_mismatch(ev: &WindowEvidence<'_>) -> bool {
+    ev.adequacy.is_some_and(|a| !a.adequate)
 }
 
 /// The decision after a window.
@@ -104,8 +144,10 @@ pub struct FaultStatus {
     pub active: bool,
     /// When it became active (sample time), while it is.
     pub since: Option<f64>,
-    /// Per parameter: whether its flag is active.
+    /// Per parameter: whether its flag is active (none while the fault is a mismatch).
     pub deviating: Vec<bool>,
+    /// The active fault's kind (`None` while none is active).
+    pub kind: Option<FaultKind>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -139,6 +181,10 @@ pub struct Detector {
     cfg: DetectConfig,
     flags: Vec<Flag>,
     stream_flag: Flag,
+    /// The mismatch flag ([`judged_mismatch`] windows, with persistence).
+    mismatch_flag: Flag,
+    /// Whether the method's test holds a parameter fault.
+    parameter_active: bool,
     /// Length of the threshold rule's history (at least 1).
     history_len: usize,
     history: VecDeque<Vec<f64>>,
@@ -163,6 +209,8 @@ impl Detector {
         Detector {
             flags: vec![Flag::default(); k],
             stream_flag: Flag::default(),
+            mismatch_flag: Flag::default(),
+            parameter_active: false,
             history_len: history.max(1),
             history: VecDeque::with_capacity(history.max(1) + 1),
             since: None,
@@ -192,11 +240,15 @@ impl Detector {
     /// The status without a new window (before the first fit, or after a failed one).
     pub fn status(&self) -> FaultStatus {
         let active = self.since.is_some();
+        let mismatch = self.mismatch_flag.active;
         let mut deviating: Vec<bool> = self.flags.iter().map(|f| f.active).collect();
-        if self.cfg.method == Method::Lrt {
+        if mismatch {
+            // A model that does not explain the data names no parameter.
+            deviating.iter_mut().for_each(|d| *d = false);
+        } else if self.cfg.method == Method::Lrt {
             // Name only while the joint test holds the fault; name the most deviating parameter
             // when no single one passes the second stage.
-            if !active {
+            if !self.parameter_active {
                 deviating.iter_mut().for_each(|d| *d = false);
             } else if !deviating.iter().any(|&d| d) {
                 if let Some(i) = (0..self.last_z.len())
@@ -206,10 +258,18 @@ impl Detector {
                 }
             }
         }
+        let kind = if mismatch {
+            Some(FaultKind::Mismatch)
+        } else if self.parameter_active {
+            Some(FaultKind::Parameter)
+        } else {
+            None
+        };
         FaultStatus {
             active,
             since: self.since,
             deviating,
+            kind,
         }
     }
 
@@ -259,7 +319,7 @@ impl Detector {
         for (flag, &f) in self.flags.iter_mut().zip(&fired) {
             flag.observe(f, persistence);
         }
-        let stream_active = match self.cfg.method {
+        self.parameter_active = match self.cfg.method {
             Method::Lrt => {
                 let joint = ev
                     .nll
@@ -269,6 +329,9 @@ impl Detector {
             }
             _ => self.flags.iter().any(|f| f.active),
         };
+        self.mismatch_flag
+            .observe(judged_mismatch(&ev), persistence);
+        let stream_active = self.parameter_active || self.mismatch_flag.active;
         if stream_active {
             self.since.get_or_insert(ev.t);
         } else {
@@ -295,6 +358,7 @@ mod tests {
             std,
             nominal: nom,
             nll: None,
+            adequacy: None,
         }
     }
 
@@ -380,6 +444,75 @@ mod tests {
         assert!(st.active);
         // No standard errors: the joint test still names one parameter.
         assert_eq!(st.deviating.iter().filter(|&&d| d).count(), 1);
+    }
+
+    /// An adequacy result with the given verdict (the statistics do not matter to the rule).
+    fn adequacy(adequate: bool) -> Adequacy {
+        let t = crate::adequacy::TestResult {
+            statistic: 0.0,
+            dof: 1,
+            p_value: 1.0,
+            rejects: !adequate,
+        };
+        Adequacy {
+            alpha: 1e-3,
+            nis: t,
+            whiteness: vec![t],
+            adequate,
+        }
+    }
+
+    #[test]
+    fn an_inadequate_window_is_a_mismatch_that_names_nothing() {
+        let cfg = DetectConfig {
+            method: Method::Lrt,
+            alpha: 1e-3,
+            alpha_name: 0.05,
+            persistence: 2,
+            ..Default::default()
+        };
+        let mut d = Detector::new(cfg, 2, 30);
+        let std = [Some(0.01), Some(0.1)];
+        let (good, bad) = (adequacy(true), adequacy(false));
+        let mut e = ev(0.0, &[1.1, 1.0], &std, &[1.0, 1.0]);
+        e.nll = Some((-100.0, -90.0));
+        // (joint test fires, adequate) per window; persistence 2.
+        let windows = [
+            (false, false),
+            (false, false), // mismatch raised: persistence met
+            (true, false),  // θ deviates too: still a mismatch, nothing named
+            (true, true),   // adequate once: the mismatch flag holds (persistence)
+            (true, true),   // cleared: the parameter fault shows, θ named
+            (false, true),
+            (false, true), // everything quiet twice: cleared
+        ];
+        let mut got = vec![];
+        for (i, (joint, adequate)) in windows.iter().enumerate() {
+            e.t = i as f64;
+            e.nll = Some((-100.0, if *joint { -90.0 } else { -99.9 }));
+            e.adequacy = Some(if *adequate { &good } else { &bad });
+            assert_eq!(judged_mismatch(&e), !adequate);
+            let st = d.observe(e);
+            got.push((st.active, st.kind, st.deviating.clone(), st.since));
+        }
+        use FaultKind::{Mismatch, Parameter};
+        let none = vec![false, false];
+        let theta = vec![true, false];
+        assert_eq!(
+            got,
+            vec![
+                (false, None, none.clone(), None),
+                (true, Some(Mismatch), none.clone(), Some(1.0)),
+                (true, Some(Mismatch), none.clone(), Some(1.0)),
+                (true, Some(Mismatch), none.clone(), Some(1.0)),
+                (true, Some(Parameter), theta.clone(), Some(1.0)),
+                (true, Some(Parameter), theta, Some(1.0)),
+                (false, None, none, None),
+            ]
+        );
+        // Untested windows (no adequacy) are never a mismatch.
+        e.adequacy = None;
+        assert!(!judged_mismatch(&e));
     }
 
     #[test]

@@ -23,14 +23,19 @@ use std::sync::Arc;
 use indexmap::IndexMap;
 use nalgebra::DVector;
 
+use crate::adequacy::Adequacy;
 use crate::detect::{DetectConfig, Detector, FaultStatus, WindowEvidence};
 use crate::discretize::{dt_key, Discrete, Discretizer, Hold};
 use crate::filter::{self, Gaussian};
 use crate::fit::{fit_window, FitError, FitOptions, FitResult};
 use crate::likelihood::{Span, Trace, WindowLikelihood, WindowPrior};
 use crate::model::{Model, SystemMatrices};
+use crate::pass::Observed;
 use crate::smoother;
-use crate::wire::{Estimate, FaultSummary, FitInfo, Smoothed, StateEstimate, WindowInfo};
+use crate::wire::{
+    AdequacySummary, Estimate, FaultSummary, FitInfo, NisSummary, Smoothed, StateEstimate,
+    WhitenessSummary, WindowInfo,
+};
 
 /// Where the window filter's prior comes from (SPEC §3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -253,6 +258,10 @@ pub struct Estimator {
     // Scratch for the contiguous span of a fit.
     window: WindowSpan,
     trace: Trace,
+    /// Scratch: the standardised innovations of the window pass at p̂ (sample-major).
+    innovations: Vec<f64>,
+    /// The model's adequacy at p̂ on the last step's window (`None`: no fit, or it failed).
+    adequacy: Option<Adequacy>,
     failed_fits: u64,
     /// Why the last step's fit failed (`None` when it converged or did not run).
     fit_error: Option<FitError>,
@@ -305,6 +314,8 @@ impl Estimator {
             },
             window: WindowSpan::default(),
             trace: Trace::default(),
+            innovations: Vec::new(),
+            adequacy: None,
             failed_fits: 0,
             fit_error: None,
             segment_start: 0,
@@ -360,6 +371,11 @@ impl Estimator {
     pub fn estimate(&self) -> &[f64] {
         &self.p_hat
     }
+    /// The model's adequacy at p̂ on the last step's window: `None` while warming up, on a
+    /// skipped fit, or when the fit failed (the evidence the decision took as [`WindowEvidence::adequacy`]).
+    pub fn adequacy(&self) -> Option<&Adequacy> {
+        self.adequacy.as_ref()
+    }
     /// Time of the last accepted sample.
     pub fn last_t(&self) -> Option<f64> {
         self.buffer.back().map(|s| s.t)
@@ -413,6 +429,7 @@ impl Estimator {
 
         let full = seq + 1 >= self.segment_start + n_win as u64;
         self.fit_error = None;
+        self.adequacy = None;
         let mut fit_info = None;
         let mut window_state: Option<(Gaussian, Option<Smoothed>)> = None;
         if full && fit {
@@ -437,9 +454,13 @@ impl Estimator {
                 self.inv_hessian_z = None;
             }
             let nll_hat = result.nll;
-            // The window filter at p̂: its state at t, the smoother and (for lrt) NLL(p_nominal).
+            // The window filter at p̂: its state at t, the smoother, the adequacy tests and (for
+            // lrt) NLL(p_nominal).
             window_state = self.window_pass();
             // A failed fit keeps the last decision: there is no new evidence.
+            if !accepted {
+                self.adequacy = None;
+            }
             if accepted {
                 let nominal = self.model.nominal();
                 let nll_nominal = if self.detector.needs_nominal_nll() {
@@ -453,6 +474,7 @@ impl Estimator {
                     std: &self.std,
                     nominal: &nominal,
                     nll: nll_nominal.map(|nom| (nll_hat, nom)),
+                    adequacy: self.adequacy.as_ref(),
                 };
                 self.fault = self.detector.observe(ev);
             }
@@ -507,6 +529,7 @@ impl Estimator {
                     .filter(|(_, d)| **d)
                     .map(|(n, _)| n.to_string())
                     .collect(),
+                kind: self.fault.kind,
             },
             state: StateEstimate {
                 x: state.x.iter().copied().collect(),
@@ -518,6 +541,7 @@ impl Estimator {
                 len: win_len,
                 t_start,
             },
+            adequacy: self.adequacy.as_ref().map(|a| self.adequacy_summary(a)),
             input_held: false,
         })
     }
@@ -713,24 +737,67 @@ impl Estimator {
             .ok()
     }
 
-    /// The window filter at p̂: filtered state at the newest sample and the smoothed window.
+    /// The window filter at p̂: filtered state at the newest sample and the smoothed window;
+    /// the adequacy tests of its standardised innovations go to `self.adequacy`.
     fn window_pass(&mut self) -> Option<(Gaussian, Option<Smoothed>)> {
         let w = &self.window;
+        let innovations = &mut self.innovations;
+        innovations.clear();
+        let mut observe = |o: &Observed<'_>| {
+            if o.in_nll {
+                o.push_standardised(innovations);
+            }
+        };
         self.lik
-            .nll(
+            .nll_observed(
                 &self.model,
                 &self.p_hat,
                 w.prior.as_ref()?,
                 w.span(),
                 Some(&mut self.trace),
+                &mut observe,
             )
             .ok()?;
+        self.adequacy = Adequacy::assess(
+            &self.innovations,
+            self.model.r(),
+            self.cfg.detect.alpha_model,
+        );
         let last = self.trace.filtered.last()?.clone();
         let smoothed = self.cfg.smooth.then(|| Smoothed {
             t: w.t[w.nll_from..].to_vec(),
             x: smoother::rts_means(&self.trace, w.nll_from),
         });
         Some((last, smoothed))
+    }
+
+    /// The wire form of an adequacy result, keyed by the model's output names.
+    fn adequacy_summary(&self, a: &Adequacy) -> AdequacySummary {
+        AdequacySummary {
+            adequate: a.adequate,
+            alpha: a.alpha,
+            nis: NisSummary {
+                statistic: a.nis.statistic,
+                dof: a.nis.dof,
+                p_value: a.nis.p_value,
+            },
+            whiteness: self
+                .model
+                .outputs
+                .iter()
+                .zip(&a.whiteness)
+                .map(|(name, w)| {
+                    (
+                        name.clone(),
+                        WhitenessSummary {
+                            statistic: w.statistic,
+                            lags: w.dof,
+                            p_value: w.p_value,
+                        },
+                    )
+                })
+                .collect(),
+        }
     }
 
     /// Advances the running filter to the newest sample with p̂ and stores its estimate there.
@@ -978,6 +1045,66 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The NIS at p̂ on healthy windows of case a (N = 30, r = 2; 12 seeds, windows ending
+    /// before the fault at 10 s): its mean is N·r = 60, not N·r − k = 58 (measured 59.4 over 60
+    /// seeds), and its variance about half χ²₆₀'s 120 (measured 54: the fitted σ takes up the
+    /// rest), so χ²_{N·r} holds both tails at or below α.
+    #[test]
+    fn nis_at_the_estimate_is_chi_square_n_r() {
+        let model = Arc::new(robot());
+        let sc = crate::sim::Scenario::from_json(
+            include_str!("../../../config/scenarios/case-a.json"),
+            "case-a.json",
+        )
+        .unwrap();
+        let mut nis = vec![];
+        for seed in 1..=12 {
+            let data = crate::sim::simulate(&model, &sc, seed).unwrap();
+            let mut est = Estimator::new("s", model.clone(), EstimatorConfig::default());
+            for k in 0..100 {
+                let e = est.step_data(&data, k, true).unwrap();
+                let a = est.adequacy();
+                assert_eq!(a.is_some(), k >= 29, "k = {k}");
+                if let Some(a) = a {
+                    assert_eq!((a.nis.dof, a.whiteness.len()), (60, 2));
+                    assert_eq!(e.adequacy.as_ref().unwrap().nis.statistic, a.nis.statistic);
+                    nis.push(a.nis.statistic);
+                }
+            }
+        }
+        let n = nis.len() as f64;
+        let mean = nis.iter().sum::<f64>() / n;
+        let var = nis.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        eprintln!(
+            "NIS at p̂: {} windows, mean {mean:.2}, variance {var:.1}",
+            nis.len()
+        );
+        assert!((mean - 60.0).abs() < (mean - 58.0).abs(), "mean {mean}");
+        assert!((mean - 60.0).abs() < 1.0, "mean {mean}");
+        assert!(var < 120.0, "variance {var}");
+    }
+
+    #[test]
+    fn no_adequacy_without_a_fit_and_a_failed_fit_has_none() {
+        let data = case_data("a");
+        let mut est = Estimator::new("s", Arc::new(robot()), EstimatorConfig::default());
+        for k in 0..40 {
+            let e = est.step_data(&data, k, k != 35).unwrap();
+            let warm = k < 29 || k == 35;
+            assert_eq!(e.adequacy.is_none(), warm, "k = {k}");
+            assert_eq!(est.adequacy().is_none(), warm, "k = {k}");
+        }
+        est.cfg.fit.max_iters = 1;
+        est.inv_hessian_z = None;
+        est.p_hat = vec![0.3, 0.9];
+        let e = est.step_data(&data, 40, true).unwrap();
+        assert!(!e.fit.as_ref().unwrap().converged);
+        assert!(e.adequacy.is_none() && est.adequacy().is_none());
+        let json = serde_json::to_value(&e).unwrap();
+        assert!(json.get("adequacy").is_none(), "{json}");
+        assert!(json["fault"].get("kind").is_none(), "{json}");
     }
 
     #[test]

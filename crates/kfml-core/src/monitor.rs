@@ -6,6 +6,7 @@
 use indexmap::IndexMap;
 
 use crate::data::DataSet;
+use crate::detect::FaultKind;
 use crate::estimator::{Estimator, SampleError};
 use crate::model::Model;
 use crate::wire::{Estimate, FaultEvent, ParameterDeviation};
@@ -15,7 +16,7 @@ use crate::wire::{Estimate, FaultEvent, ParameterDeviation};
 pub struct Output {
     /// Its estimate, with the stream's `seq` and `input_held` set.
     pub estimate: Estimate,
-    /// The fault event, when the decision (active, or the deviating set) changed with it.
+    /// The fault event, when the decision (active, the deviating set or the kind) changed with it.
     pub fault: Option<FaultEvent>,
 }
 
@@ -26,8 +27,8 @@ pub struct Monitor {
     estimator: Estimator,
     /// Accepted measurements of the stream before the current estimator: added to its `seq`.
     seq_base: u64,
-    /// The last reported decision: (active, deviating parameters); none active at the start.
-    decision: (bool, Vec<String>),
+    /// The last reported decision: (active, deviating parameters, kind); none at the start.
+    decision: (bool, Vec<String>, Option<FaultKind>),
 }
 
 impl Monitor {
@@ -36,7 +37,7 @@ impl Monitor {
         Monitor {
             estimator,
             seq_base: 0,
-            decision: (false, vec![]),
+            decision: (false, vec![], None),
         }
     }
 
@@ -88,11 +89,11 @@ impl Monitor {
 
     /// The fault event of `e`, when its decision differs from the one last reported.
     fn fault_change(&mut self, e: &Estimate) -> Option<FaultEvent> {
-        let (active, parameters) = &self.decision;
-        if *active == e.fault.active && *parameters == e.fault.parameters {
+        let (active, parameters, kind) = &self.decision;
+        if *active == e.fault.active && *parameters == e.fault.parameters && *kind == e.fault.kind {
             return None;
         }
-        self.decision = (e.fault.active, e.fault.parameters.clone());
+        self.decision = (e.fault.active, e.fault.parameters.clone(), e.fault.kind);
         Some(fault_event(self.estimator.model(), e))
     }
 }
@@ -128,6 +129,7 @@ pub fn fault_event(model: &Model, e: &Estimate) -> FaultEvent {
         t: e.t,
         active: e.fault.active,
         parameters,
+        kind: e.fault.kind,
     }
 }
 

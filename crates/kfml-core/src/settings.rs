@@ -45,6 +45,10 @@ pub struct EstimatorSettings {
     /// Second-stage rate at which the lrt method names parameters once the joint test fired.
     #[cfg_attr(feature = "clap", arg(long))]
     pub alpha_name: Option<f64>,
+    /// Level of each model-adequacy test at p̂ (NIS, whiteness per output); a window that
+    /// fails one is a `mismatch`.
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub alpha_model: Option<f64>,
     /// Windows a test must fire (or be quiet) to raise (or clear) a fault.
     #[cfg_attr(feature = "clap", arg(long))]
     pub persistence: Option<usize>,
@@ -125,6 +129,9 @@ impl EstimatorSettings {
         if let Some(v) = self.alpha_name.filter(|&v| !rate(v)) {
             fail("alpha_name", format!("{v} must be in (0, 0.5)"));
         }
+        if let Some(v) = self.alpha_model.filter(|&v| !rate(v)) {
+            fail("alpha_model", format!("{v} must be in (0, 0.5)"));
+        }
         if self.persistence == Some(0) {
             fail("persistence", "must be at least 1".into());
         }
@@ -160,6 +167,7 @@ impl EstimatorSettings {
         set(&mut base.detect.threshold, &self.threshold);
         set(&mut base.detect.alpha, &self.alpha);
         set(&mut base.detect.alpha_name, &self.alpha_name);
+        set(&mut base.detect.alpha_model, &self.alpha_model);
         set(&mut base.detect.persistence, &self.persistence);
         set(&mut base.fit.max_iters, &self.max_iters);
         set(&mut base.fit.tol_grad, &self.tol_grad);
@@ -182,6 +190,7 @@ impl From<&EstimatorConfig> for EstimatorSettings {
             threshold: Some(cfg.detect.threshold),
             alpha: Some(cfg.detect.alpha),
             alpha_name: Some(cfg.detect.alpha_name),
+            alpha_model: Some(cfg.detect.alpha_model),
             persistence: Some(cfg.detect.persistence),
             max_iters: Some(cfg.fit.max_iters),
             tol_grad: Some(cfg.fit.tol_grad),
@@ -230,7 +239,7 @@ mod tests {
 
     #[test]
     fn every_bad_value_is_named_by_its_key() {
-        let cases: [(EstimatorSettings, &str); 13] = [
+        let cases: [(EstimatorSettings, &str); 15] = [
             (
                 EstimatorSettings {
                     window: Some(0),
@@ -279,6 +288,20 @@ mod tests {
                     ..Default::default()
                 },
                 "alpha_name",
+            ),
+            (
+                EstimatorSettings {
+                    alpha_model: Some(0.0),
+                    ..Default::default()
+                },
+                "alpha_model",
+            ),
+            (
+                EstimatorSettings {
+                    alpha_model: Some(0.5),
+                    ..Default::default()
+                },
+                "alpha_model",
             ),
             (
                 EstimatorSettings {
@@ -368,6 +391,6 @@ mod tests {
         let e = serde_json::from_str::<EstimatorSettings>(r#"{"windw": 3}"#).unwrap_err();
         assert!(e.to_string().contains("windw"), "{e}");
         let all = serde_json::to_value(EstimatorSettings::default()).unwrap();
-        assert_eq!(all.as_object().unwrap().len(), 14);
+        assert_eq!(all.as_object().unwrap().len(), 15);
     }
 }

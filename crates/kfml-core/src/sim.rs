@@ -233,6 +233,9 @@ pub struct Scenario {
     pub description: Option<String>,
     /// The model file, relative to the scenario file's directory (see [`Scenario::model_path`]).
     pub model: String,
+    /// The model file the data are simulated from when it is not `model` (a model mismatch:
+    /// same inputs, outputs and parameters, other constants or states), relative like `model`.
+    pub truth_model: Option<String>,
     /// Length of the run, seconds; samples are taken at k·dt for k·dt ≤ duration.
     pub duration: f64,
     /// Sampling period, seconds.
@@ -360,6 +363,8 @@ struct ScenarioFile {
     description: Option<String>,
     #[serde(default, deserialize_with = "present")]
     model: Option<String>,
+    #[serde(default, deserialize_with = "present")]
+    truth_model: Option<String>,
     #[serde(default, deserialize_with = "present")]
     duration: Option<Number>,
     #[serde(default, deserialize_with = "present")]
@@ -763,6 +768,7 @@ impl Scenario {
             name: file.name,
             description: file.description,
             model,
+            truth_model: file.truth_model,
             duration,
             dt,
             substeps,
@@ -781,6 +787,46 @@ impl Scenario {
             Some(dir) if model.is_relative() => dir.join(model),
             _ => model.to_path_buf(),
         }
+    }
+
+    /// The truth model file's path ([`Scenario::truth_model`] resolved like
+    /// [`Scenario::model_path`]); `None` when the data come from `model` itself.
+    pub fn truth_model_path(&self, scenario_file: &Path) -> Option<PathBuf> {
+        let truth = Path::new(self.truth_model.as_ref()?);
+        Some(match scenario_file.parent() {
+            Some(dir) if truth.is_relative() => dir.join(truth),
+            _ => truth.to_path_buf(),
+        })
+    }
+
+    /// Checks that `truth` can stand for `model` in this scenario: the same inputs, outputs and
+    /// parameters in the same order (its states and constants may differ), and the scenario
+    /// fits it ([`Scenario::validate`]).
+    pub fn check_truth_model(&self, model: &Model, truth: &Model) -> Result<(), SimError> {
+        let same = |what: &str, a: &[String], b: &[String]| {
+            if a == b {
+                Ok(())
+            } else {
+                Err(field_error(
+                    &self.origin,
+                    "truth_model",
+                    format!(
+                        "the truth model {:?} has the {what} {}, the model {:?} has {}",
+                        truth.name,
+                        list_or_none(b),
+                        model.name,
+                        list_or_none(a)
+                    ),
+                ))
+            }
+        };
+        same("inputs", &model.inputs, &truth.inputs)?;
+        same("outputs", &model.outputs, &truth.outputs)?;
+        let names = |m: &Model| -> Vec<String> {
+            m.parameter_names().iter().map(|n| n.to_string()).collect()
+        };
+        same("parameters", &names(model), &names(truth))?;
+        self.validate(truth)
     }
 
     /// The fine integration step, seconds.
@@ -1191,6 +1237,40 @@ mod tests {
     }
 
     #[test]
+    fn a_truth_model_must_share_inputs_outputs_and_parameters() {
+        let text = CASE_A.replace(
+            r#""model": "../models/robot-joint.json","#,
+            r#""model": "../models/robot-joint.json", "truth_model": "truth/stiff.json","#,
+        );
+        let sc = Scenario::from_json(&text, "dir/case.json").unwrap();
+        assert_eq!(
+            sc.truth_model_path(Path::new("dir/case.json")),
+            Some(PathBuf::from("dir/truth/stiff.json"))
+        );
+        assert_eq!(scenario(CASE_A).truth_model_path(Path::new("x.json")), None);
+        let model = robot();
+        // Other constants (and states) are what a truth model is for.
+        let mut stiff = robot();
+        stiff.name = "stiff".into();
+        assert!(sc.check_truth_model(&model, &stiff).is_ok());
+        let mut other = robot();
+        other.outputs[1] = "speed".into();
+        match sc.check_truth_model(&model, &other) {
+            Err(SimError::Field { field, reason, .. }) => {
+                assert_eq!(field, "truth_model");
+                assert!(reason.contains("outputs encoder, speed"), "{reason}");
+            }
+            e => panic!("{e:?}"),
+        }
+        let mut renamed = robot();
+        renamed.parameters[0].name = "gain".into();
+        assert!(matches!(
+            sc.check_truth_model(&model, &renamed),
+            Err(SimError::Field { field, .. }) if field == "truth_model"
+        ));
+    }
+
+    #[test]
     fn steps_signal() {
         let s = Signal::Steps(vec![(0.0, 0.1), (5.0, -0.5), (20.0, 0.2)]);
         assert_eq!(s.value(-1.0), 0.1);
@@ -1406,7 +1486,7 @@ mod tests {
     fn every_rule_has_its_message_and_path() {
         // (the fields after model, duration and dt; the error's field; its reason).
         let cases = [
-            (r#""durration": 2"#, "durration", "unknown field `durration`, expected one of `name`, `description`, `model`, `duration`, `dt`, `substeps`, `window`, `hold`, `input`, `faults`, `jitter`"),
+            (r#""durration": 2"#, "durration", "unknown field `durration`, expected one of `name`, `description`, `model`, `truth_model`, `duration`, `dt`, `substeps`, `window`, `hold`, `input`, `faults`, `jitter`"),
             (r#""name": 3"#, "name", "invalid type: integer `3`, expected a string"),
             (r#""duration": "1""#, "duration", "invalid type: string \"1\", expected a number"),
             (r#""duration": 0"#, "duration", "0 is not positive"),

@@ -5,6 +5,8 @@
 use indexmap::IndexMap;
 use serde::{Deserialize, Serialize};
 
+use crate::detect::FaultKind;
+
 /// One estimate, published on `<prefix>/<stream>/estimate` for every accepted measurement.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Estimate {
@@ -28,6 +30,10 @@ pub struct Estimate {
     pub fit: Option<FitInfo>,
     /// The window this estimate was made from.
     pub window: WindowInfo,
+    /// The model's adequacy at p̂ on this window; absent while warming up, on a skipped fit and
+    /// when the fit failed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adequacy: Option<AdequacySummary>,
     /// True when the measurement was processed without a fresh input (the last one was held).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub input_held: bool,
@@ -40,8 +46,46 @@ pub struct FaultSummary {
     pub active: bool,
     /// Sample time at which it became active, while it is.
     pub since: Option<f64>,
-    /// Names of the parameters that deviate.
+    /// Names of the parameters that deviate (none for a mismatch).
     pub parameters: Vec<String>,
+    /// The active fault's kind, `parameter` or `mismatch`; absent while none is active.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<FaultKind>,
+}
+
+/// The model-adequacy tests of a window at p̂ ([`crate::adequacy`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AdequacySummary {
+    /// No test rejects at `alpha`.
+    pub adequate: bool,
+    /// The level of each test.
+    pub alpha: f64,
+    /// The normalised innovation squared against χ²_dof (two-sided).
+    pub nis: NisSummary,
+    /// The Ljung–Box whiteness test of each output's standardised innovation, by output name.
+    pub whiteness: IndexMap<String, WhitenessSummary>,
+}
+
+/// The NIS test of a window.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NisSummary {
+    /// Σ‖ε‖² over the window.
+    pub statistic: f64,
+    /// Degrees of freedom N·r.
+    pub dof: usize,
+    /// Two-sided p-value.
+    pub p_value: f64,
+}
+
+/// The Ljung–Box test of one output.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WhitenessSummary {
+    /// Q = N(N+2) Σ ρ̂ₕ² / (N − h).
+    pub statistic: f64,
+    /// The lags H (its χ² degrees of freedom).
+    pub lags: usize,
+    /// Upper-tail p-value.
+    pub p_value: f64,
 }
 
 /// A filtered state estimate: mean and marginal variances.
@@ -102,8 +146,11 @@ pub struct FaultEvent {
     pub t: f64,
     /// Whether a fault is now active.
     pub active: bool,
-    /// The deviating parameters (empty when the fault cleared).
+    /// The deviating parameters (empty when the fault cleared or is a mismatch).
     pub parameters: IndexMap<String, ParameterDeviation>,
+    /// The active fault's kind, `parameter` or `mismatch`; absent when the fault cleared.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<FaultKind>,
 }
 
 /// One parameter's deviation in a fault event.

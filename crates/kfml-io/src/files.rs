@@ -33,6 +33,22 @@ pub fn load_scenario(path: &Path) -> Result<(Scenario, Arc<Model>)> {
     Ok((scenario, model))
 }
 
+/// The model that `scenario` (loaded from `path`, with its estimator `model`) is simulated from:
+/// its `truth_model`, loaded and checked against `model`, or `model` itself.
+pub fn load_truth_model(
+    path: &Path,
+    scenario: &Scenario,
+    model: &Arc<Model>,
+) -> Result<Arc<Model>> {
+    let Some(truth_path) = scenario.truth_model_path(path) else {
+        return Ok(model.clone());
+    };
+    let truth = load_model(&truth_path)
+        .with_context(|| format!("{}: loading its truth_model", path.display()))?;
+    scenario.check_truth_model(model, &truth)?;
+    Ok(truth)
+}
+
 /// Loads a data CSV for `model`.
 pub fn load_data(path: &Path, model: &Model) -> Result<DataSet> {
     let text = read_text(path)?;
