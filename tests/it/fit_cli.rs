@@ -158,16 +158,16 @@ fn fault_events_are_written_offline_as_the_daemon_publishes_them() {
     assert!(both.parameters["theta"].deviation > 0.1, "{both:?}");
     assert!(both.parameters["sigma"].deviation > 2.0, "{both:?}");
     // Each event is a change of the estimates' decision, at its estimate, with its numbers.
-    let mut decision = (false, vec![]);
+    let mut decision = (false, vec![], None);
     let mut seen = 0;
     for e in &ests {
-        let now = (e.fault.active, e.fault.parameters.clone());
+        let now = (e.fault.active, e.fault.parameters.clone(), e.fault.kind);
         if now != decision {
             let ev = &events[seen];
             seen += 1;
             assert_eq!(
-                (ev.stream.as_str(), ev.t, ev.active),
-                ("robot", e.t, e.fault.active)
+                (ev.stream.as_str(), ev.t, ev.active, ev.kind),
+                ("robot", e.t, e.fault.active, e.fault.kind)
             );
             let named: Vec<&String> = ev.parameters.keys().collect();
             assert_eq!(named, e.fault.parameters.iter().collect::<Vec<_>>());
@@ -232,4 +232,68 @@ fn simulate_is_deterministic_per_seed() {
     let text = String::from_utf8(a).unwrap();
     assert!(text.starts_with("t,i_c,encoder,tacho,x.Omega,x.dOmega,x.eps,x.deps,p.theta,p.sigma\n"));
     assert_eq!(text.lines().count(), 316);
+}
+
+#[test]
+fn a_mismatch_scenario_is_simulated_from_its_truth_model_and_reported_as_mismatch() {
+    // The encoder reads through a 5 ms lag (a fifth state, `enc`) that the estimator's model
+    // lacks: many windows fail the adequacy test at p̂, and each such window is a `mismatch`
+    // fault that names no parameter.
+    let path = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("encoder-lag.csv");
+    let out = Command::new(env!("CARGO_BIN_EXE_kfml"))
+        .args([
+            "simulate",
+            "--scenario",
+            "config/scenarios/mismatch-encoder-lag.json",
+            "--seed",
+            "1",
+            "--out",
+        ])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let csv = std::fs::read_to_string(&path).unwrap();
+    assert!(
+        csv.starts_with(
+            "t,i_c,encoder,tacho,x.Omega,x.dOmega,x.eps,x.deps,x.enc,p.theta,p.sigma\n"
+        ),
+        "{}",
+        &csv[..100]
+    );
+    let ests = fit(path.to_str().unwrap(), "30", &[]);
+    let normal: Vec<&Estimate> = ests
+        .iter()
+        .filter(|e| e.fit.is_some() && e.t < 20.0)
+        .collect();
+    let inadequate: Vec<&&Estimate> = normal
+        .iter()
+        .filter(|e| !e.adequacy.as_ref().unwrap().adequate)
+        .collect();
+    eprintln!(
+        "{} of {} healthy windows inadequate",
+        inadequate.len(),
+        normal.len()
+    );
+    assert!(inadequate.len() * 4 > normal.len(), "{}", inadequate.len());
+    for e in ests
+        .iter()
+        .filter(|e| e.adequacy.as_ref().is_some_and(|a| !a.adequate))
+    {
+        assert_eq!(
+            e.fault.kind,
+            Some(kfml_core::detect::FaultKind::Mismatch),
+            "t = {}",
+            e.t
+        );
+        assert!(
+            e.fault.active && e.fault.parameters.is_empty(),
+            "t = {}",
+            e.t
+        );
+    }
 }
