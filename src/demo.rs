@@ -22,6 +22,7 @@ use crate::cli::{scenario_estimator_config, EstimatorSettings};
 use crate::config::ServeConfig;
 use crate::service::Daemon;
 use kfml_core::data::DataSet;
+use kfml_core::detect::FaultKind;
 use kfml_core::estimator::EstimatorConfig;
 use kfml_core::model::Model;
 use kfml_core::sim::Scenario;
@@ -236,10 +237,10 @@ async fn collect(
                         .enumerate()
                         .map(|(i, n)| fmt_param(&e, n, truth.as_ref().map(|t| t[i])))
                         .collect();
-                    let fault = if e.fault.parameters.is_empty() {
-                        "none".to_string()
-                    } else {
-                        e.fault.parameters.join(",")
+                    let fault = match e.fault.kind {
+                        Some(FaultKind::Mismatch) => "mismatch".to_string(),
+                        _ if e.fault.parameters.is_empty() => "none".to_string(),
+                        _ => e.fault.parameters.join(","),
                     };
                     println!("t = {:5.1} s  {}  fault: {fault}", e.t, params.join("  "));
                 }

@@ -157,17 +157,22 @@ mod tests {
         let outs: Vec<Output> = (0..data.len())
             .map(|k| m.step_data(&data, k).unwrap())
             .collect();
-        let mut decision = (false, vec![]);
+        let mut decision = (false, vec![], None);
         for (k, o) in outs.iter().enumerate() {
             let e = &o.estimate;
             assert_eq!((e.seq, e.input_held), (k as u64, false));
-            let now = (e.fault.active, e.fault.parameters.clone());
+            let now = (e.fault.active, e.fault.parameters.clone(), e.fault.kind);
             assert_eq!(o.fault.is_some(), now != decision, "k = {k}");
+            // A fault is active exactly when it has a kind; a mismatch names nothing.
+            assert_eq!(e.fault.active, e.fault.kind.is_some(), "k = {k}");
+            if e.fault.kind == Some(FaultKind::Mismatch) {
+                assert!(e.fault.parameters.is_empty(), "k = {k}");
+            }
             decision = now;
             if let Some(ev) = &o.fault {
                 assert_eq!(
-                    (ev.stream.as_str(), ev.t, ev.active),
-                    ("robot", e.t, e.fault.active)
+                    (ev.stream.as_str(), ev.t, ev.active, ev.kind),
+                    ("robot", e.t, e.fault.active, e.fault.kind)
                 );
                 let named: Vec<&String> = ev.parameters.keys().collect();
                 assert_eq!(named, e.fault.parameters.iter().collect::<Vec<_>>());
