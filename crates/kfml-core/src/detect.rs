@@ -9,7 +9,10 @@
 //! - `lrt`: the joint likelihood ratio 2·(NLL(p_nom) − NLL(p̂)) > χ²_k(1 − α) raises the stream's
 //!   fault; while it is raised, the parameters are named by a second-stage Wald test at
 //!   `alpha_name` (the largest |z| when none passes), so a deterministic fault (θ) and a noise
-//!   fault (σ) are told apart without naming anything on a normal window.
+//!   fault (σ) are told apart without naming anything on a normal window. The estimator replaces
+//!   this naming by the change-point search of [`crate::isolate`] where the model has exact
+//!   gradients (a window straddling a change fits best with more noise, so the Wald stage names σ
+//!   first on a θ fault).
 
 use std::collections::VecDeque;
 use std::fmt;
@@ -104,8 +107,12 @@ pub struct FaultStatus {
     pub active: bool,
     /// When it became active (sample time), while it is.
     pub since: Option<f64>,
-    /// Per parameter: whether its flag is active.
+    /// Per parameter: whether its flag is active (under `lrt` with a change-point search: whether
+    /// the search names it).
     pub deviating: Vec<bool>,
+    /// The onset of the change and its interval, from the change-point search
+    /// ([`crate::isolate`]), while the fault is active.
+    pub onset: Option<(f64, [f64; 2])>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -210,6 +217,7 @@ impl Detector {
             active,
             since: self.since,
             deviating,
+            onset: None,
         }
     }
 

@@ -4,7 +4,8 @@
 //! Per measurement k (paper §3.5):
 //! 1. once N measurements are in, fit p̂ on the window [k−N+1, k] from the previous p̂;
 //! 2. run the smoother over the window with p̂ and take the filtered state at k;
-//! 3. decide on a fault;
+//! 3. decide on a fault; under `lrt`, while it is active, search the window for the change point
+//!    that names the parameters and gives the onset ([`crate::isolate`]);
 //! 4. advance the running filter (the filter over the whole stream) to k with the latest p̂.
 //!
 //! Before the first N measurements there is no fit: p̂ is the initial guess and the state comes
@@ -23,10 +24,12 @@ use std::sync::Arc;
 use indexmap::IndexMap;
 use nalgebra::DVector;
 
+use crate::detect::Method;
 use crate::detect::{DetectConfig, Detector, FaultStatus, WindowEvidence};
 use crate::discretize::{dt_key, Discrete, Discretizer, Hold};
 use crate::filter::{self, Gaussian};
 use crate::fit::{fit_window, FitError, FitOptions, FitResult};
+use crate::isolate::{IsolateConfig, Isolator, Search};
 use crate::likelihood::{Span, Trace, WindowLikelihood, WindowPrior};
 use crate::model::{Model, SystemMatrices};
 use crate::smoother;
@@ -267,6 +270,17 @@ pub struct Estimator {
     restart_filter: bool,
     /// Scratch for the median sampling interval.
     dts: Vec<f64>,
+    /// The change-point search of the `lrt` decision (None for other methods, or a model
+    /// without exact gradients: they name parameters by their own tests).
+    isolator: Option<Isolator>,
+    /// p̂ after each of the last N measurements since the first converged fit, flat (oldest
+    /// first): the pre-change estimate of a window is the one of the window that ended where it
+    /// begins.
+    history: VecDeque<f64>,
+    /// Whether the last step ran a change-point search.
+    searched: bool,
+    /// Whether a fit has converged yet (p̂ is an estimate, not the initial guess).
+    fitted: bool,
 }
 
 /// The filter over the whole stream, with the latest estimate.
@@ -313,6 +327,12 @@ impl Estimator {
             update_failures: 0,
             restart_filter: false,
             dts: Vec::new(),
+            isolator: (cfg.detect.method == Method::Lrt
+                && WindowLikelihood::has_exact_gradient(&model))
+            .then(|| Isolator::new(IsolateConfig::new(cfg.detect.alpha_name, cfg.detect.alpha))),
+            history: VecDeque::with_capacity((cfg.window + 1) * k),
+            searched: false,
+            fitted: false,
             model,
             cfg,
         }
@@ -322,6 +342,15 @@ impl Estimator {
     /// check and time the kernel against it.
     pub fn heap_only(mut self) -> Self {
         self.lik = self.lik.heap_only();
+        self
+    }
+
+    /// The same estimator with the change-point search's settings `cfg` (`lrt` only; by
+    /// default [`IsolateConfig::new`] at `alpha_name` and `alpha`).
+    pub fn with_isolate_config(mut self, cfg: IsolateConfig) -> Self {
+        if self.isolator.is_some() {
+            self.isolator = Some(Isolator::new(cfg));
+        }
         self
     }
 
@@ -432,6 +461,7 @@ impl Estimator {
                 self.p_hat.clone_from(&result.p);
                 self.std.clone_from(&result.std);
                 self.inv_hessian_z.clone_from(&result.inv_hessian_z);
+                self.fitted = true;
             } else {
                 self.failed_fits += 1;
                 self.inv_hessian_z = None;
@@ -455,6 +485,7 @@ impl Estimator {
                     nll: nll_nominal.map(|nom| (nll_hat, nom)),
                 };
                 self.fault = self.detector.observe(ev);
+                self.isolate(nll_hat);
             }
             fit_info = Some(FitInfo {
                 nll: nll_hat.is_finite().then_some(nll_hat),
@@ -478,6 +509,7 @@ impl Estimator {
             });
         }
 
+        self.record_estimate();
         let running = self.advance_running_filter();
         let (state, smoothed) = window_state.unwrap_or((running, None));
         let in_segment = (self.seq - self.segment_start) as usize;
@@ -507,6 +539,8 @@ impl Estimator {
                     .filter(|(_, d)| **d)
                     .map(|(n, _)| n.to_string())
                     .collect(),
+                onset: self.fault.onset.map(|(t, _)| t),
+                onset_interval: self.fault.onset.map(|(_, i)| i),
             },
             state: StateEstimate {
                 x: state.x.iter().copied().collect(),
@@ -541,6 +575,71 @@ impl Estimator {
     /// The current fault decision.
     pub fn fault(&self) -> &FaultStatus {
         &self.fault
+    }
+
+    /// The last change-point search of the current fault (`lrt` only): every hypothesis at its
+    /// best onset, the decision, and the best split fit's standardised innovations.
+    pub fn isolation(&self) -> Option<&Search> {
+        self.isolator.as_ref()?.last()
+    }
+
+    /// Whether the last step ran a change-point search.
+    pub fn searched(&self) -> bool {
+        self.searched
+    }
+
+    /// Change-point searches run so far.
+    pub fn searches(&self) -> u64 {
+        self.isolator.as_ref().map_or(0, Isolator::searches)
+    }
+
+    /// Under `lrt`, replaces the detector's naming by the change-point search's: while the
+    /// fault is active the search runs by its rule ([`crate::isolate`]) and its decided set is
+    /// named (none while undecided); a cleared fault forgets it.
+    fn isolate(&mut self, nll_hat: f64) {
+        self.searched = false;
+        let Some(iso) = self.isolator.as_mut() else {
+            return;
+        };
+        if !self.fault.active {
+            iso.clear();
+            return;
+        }
+        let before = pre_change(&self.history, self.p_hat.len(), self.cfg.window)
+            .unwrap_or_else(|| self.model.nominal());
+        let w = &self.window;
+        if let Some(prior) = w.prior.as_ref() {
+            // A search the filter cannot run keeps the last result.
+            self.searched = iso
+                .on_alarm(
+                    &self.model,
+                    &mut self.lik,
+                    prior,
+                    w.span(),
+                    &before,
+                    &self.p_hat,
+                    nll_hat,
+                )
+                .unwrap_or(false);
+        }
+        let named = iso.named().unwrap_or(&[]);
+        for (i, d) in self.fault.deviating.iter_mut().enumerate() {
+            *d = named.contains(&i);
+        }
+        self.fault.onset = iso.onset();
+    }
+
+    /// Appends p̂ after this measurement to the history (N entries), from the first converged
+    /// fit on.
+    fn record_estimate(&mut self) {
+        if self.isolator.is_none() || !self.fitted {
+            return;
+        }
+        let k = self.p_hat.len();
+        self.history.extend(self.p_hat.iter().copied());
+        while self.history.len() > self.cfg.window * k {
+            self.history.pop_front();
+        }
     }
 
     /// Whether a sample at `t` comes after a gap longer than `max_gap` median intervals.
@@ -781,6 +880,12 @@ impl Estimator {
         self.buffer[len - 1].filtered = state.clone();
         state
     }
+}
+
+/// The pre-change estimate of the newest window: p̂ of the window that ended just before it
+/// begins (the oldest of the N entries of `history`, k values each), once the history is full.
+fn pre_change(history: &VecDeque<f64>, k: usize, window: usize) -> Option<Vec<f64>> {
+    (k > 0 && history.len() == window * k).then(|| history.iter().take(k).copied().collect())
 }
 
 #[cfg(test)]

@@ -30,6 +30,8 @@
 //! - [`fit`]: BFGS (argmin) over unconstrained coordinates, standard errors from the Hessian;
 //! - [`smoother`]: the RTS smoother over the window;
 //! - [`detect`]: the fault decision (the paper's threshold rule, Wald, likelihood ratio);
+//! - [`isolate`]: which parameters changed and when — the change-point search of the `lrt`
+//!   decision;
 //! - [`estimator`]: one stream — window, running filter, window prior, warm start → [`wire::Estimate`];
 //! - [`monitor`]: the stream's outputs as values — estimates with their `seq` and fault events;
 //! - [`sink`]: where outputs go — the [`sink::OutputSink`] trait and the JSON-lines writer;
@@ -71,6 +73,7 @@ pub mod discretize;
 pub mod estimator;
 pub mod filter;
 pub mod fit;
+pub mod isolate;
 pub mod kernel;
 pub mod keys;
 pub mod likelihood;

@@ -91,13 +91,31 @@ impl WindowLikelihood {
         grad: &mut [f64],
         fisher: Option<&mut DMatrix<f64>>,
     ) -> Result<f64, FilterError> {
-        let k = p.len();
+        self.nll_grad_of(model, p, None, prior, span, grad, fisher)
+    }
+
+    /// [`WindowLikelihood::nll_grad`] by the parameters `of` alone (indices into p; `None`: all
+    /// of them): `grad` has one entry per index and the Fisher information is |of|×|of|. The
+    /// pass carries only their sensitivities, so a subset costs less.
+    #[allow(clippy::too_many_arguments)]
+    pub fn nll_grad_of(
+        &mut self,
+        model: &Model,
+        p: &[f64],
+        of: Option<&[usize]>,
+        prior: &WindowPrior,
+        span: Span<'_>,
+        grad: &mut [f64],
+        fisher: Option<&mut DMatrix<f64>>,
+    ) -> Result<f64, FilterError> {
+        let k = of.map_or(p.len(), <[usize]>::len);
         model.matrices_into(p, &mut self.scratch, &mut self.sys);
         if self.dsys.len() != k {
             self.dsys = vec![self.sys.clone(); k];
         }
         for i in 0..k {
-            model.derivatives_into(p, i, &mut self.scratch, &mut self.dsys[i]);
+            let which = of.map_or(i, |o| o[i]);
+            model.derivatives_into(p, which, &mut self.scratch, &mut self.dsys[i]);
         }
         // Discretise every distinct interval of the span once, then run the pass.
         self.used = 0;

@@ -128,6 +128,7 @@ pub fn fault_event(model: &Model, e: &Estimate) -> FaultEvent {
         t: e.t,
         active: e.fault.active,
         parameters,
+        onset: e.fault.onset,
     }
 }
 
@@ -175,15 +176,32 @@ mod tests {
                 }
             }
         }
-        // σ is named first (10.1 s), θ once the window has seen enough of the fault.
+        // The change-point search: raised at 10.1 s with the change at 10.0 s (the onset) and
+        // nothing named yet, σ named at 10.2 s, both by 10.5 s, and never anything else.
         let events: Vec<&FaultEvent> = outs.iter().filter_map(|o| o.fault.as_ref()).collect();
-        let first = events.first().expect("a fault event");
-        assert!(first.active && (10.0..11.0).contains(&first.t), "{first:?}");
-        let theta = events.iter().find(|ev| ev.parameters.contains_key("theta"));
-        assert!(
-            theta.is_some_and(|ev| (10.0..12.5).contains(&ev.t)),
+        let named: Vec<(f64, Vec<&str>, Option<f64>)> = events
+            .iter()
+            .map(|ev| {
+                (
+                    ev.t,
+                    ev.parameters.keys().map(String::as_str).collect(),
+                    ev.onset,
+                )
+            })
+            .collect();
+        assert_eq!(
+            named,
+            vec![
+                (10.1, vec![], Some(10.0)),
+                (10.2, vec!["sigma"], Some(10.0)),
+                (10.5, vec!["theta", "sigma"], Some(10.0)),
+            ],
             "{events:?}"
         );
+        let last = &outs.last().unwrap().estimate.fault;
+        assert_eq!((last.since, last.onset), (Some(10.1), Some(10.0)));
+        let [lo, hi] = last.onset_interval.unwrap();
+        assert!(lo <= 10.0 && 10.0 <= hi && hi - lo <= 0.2, "{lo} {hi}");
     }
 
     #[test]

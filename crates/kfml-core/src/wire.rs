@@ -42,6 +42,13 @@ pub struct FaultSummary {
     pub since: Option<f64>,
     /// Names of the parameters that deviate.
     pub parameters: Vec<String>,
+    /// When the change happened (sample time after which it took effect), from the change-point
+    /// search of the `lrt` decision, while a fault is active.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub onset: Option<f64>,
+    /// The onset's profile-likelihood interval, [earliest, latest], with `onset`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub onset_interval: Option<[f64; 2]>,
 }
 
 /// A filtered state estimate: mean and marginal variances.
@@ -104,6 +111,9 @@ pub struct FaultEvent {
     pub active: bool,
     /// The deviating parameters (empty when the fault cleared).
     pub parameters: IndexMap<String, ParameterDeviation>,
+    /// The fault's onset at the time of the event (see [`FaultSummary::onset`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub onset: Option<f64>,
 }
 
 /// One parameter's deviation in a fault event.
