@@ -9,7 +9,10 @@
 //! - `lrt`: the joint likelihood ratio 2·(NLL(p_nom) − NLL(p̂)) > χ²_k(1 − α) raises the stream's
 //!   fault; while it is raised, the parameters are named by a second-stage Wald test at
 //!   `alpha_name` (the largest |z| when none passes), so a deterministic fault (θ) and a noise
-//!   fault (σ) are told apart without naming anything on a normal window.
+//!   fault (σ) are told apart without naming anything on a normal window. The estimator replaces
+//!   this naming by the change-point search of [`crate::isolate`] where the model has exact
+//!   gradients (a window straddling a change fits best with more noise, so the Wald stage names σ
+//!   first on a θ fault).
 //!
 //! Besides the method's test, every window's model adequacy at p̂ ([`crate::adequacy`]) takes
 //! part: a window that the model fails to explain is a `mismatch` ([`judged_mismatch`]), with a
@@ -144,10 +147,14 @@ pub struct FaultStatus {
     pub active: bool,
     /// When it became active (sample time), while it is.
     pub since: Option<f64>,
-    /// Per parameter: whether its flag is active (none while the fault is a mismatch).
+    /// Per parameter: whether its flag is active (none while the fault is a mismatch; under
+    /// `lrt` with a change-point search: whether the search names it).
     pub deviating: Vec<bool>,
     /// The active fault's kind (`None` while none is active).
     pub kind: Option<FaultKind>,
+    /// The onset of the change and its interval, from the change-point search
+    /// ([`crate::isolate`]), while the fault is active.
+    pub onset: Option<(f64, [f64; 2])>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -270,6 +277,7 @@ impl Detector {
             since: self.since,
             deviating,
             kind,
+            onset: None,
         }
     }
 

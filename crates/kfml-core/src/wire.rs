@@ -51,6 +51,13 @@ pub struct FaultSummary {
     /// The active fault's kind, `parameter` or `mismatch`; absent while none is active.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub kind: Option<FaultKind>,
+    /// When the change happened (sample time after which it took effect), from the change-point
+    /// search of the `lrt` decision, while a fault is active.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub onset: Option<f64>,
+    /// The onset's profile-likelihood interval, [earliest, latest], with `onset`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub onset_interval: Option<[f64; 2]>,
 }
 
 /// The model-adequacy tests of a window at p̂ ([`crate::adequacy`]).
@@ -151,6 +158,9 @@ pub struct FaultEvent {
     /// The active fault's kind, `parameter` or `mismatch`; absent when the fault cleared.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub kind: Option<FaultKind>,
+    /// The fault's onset at the time of the event (see [`FaultSummary::onset`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub onset: Option<f64>,
 }
 
 /// One parameter's deviation in a fault event.
