@@ -6,7 +6,11 @@
 //! expected information at the true parameters (its inverse is the Cramér–Rao bound). A window
 //! is *normal* when it ends before the first fault and *faulty* when it starts at or after the
 //! last one; windows over a change count for detection only. The three decision methods run
-//! over the same fits, so their rows differ only by the decision.
+//! over the same fits, so their rows differ only by the decision. The estimator's own method
+//! names parameters as the estimator did (under `lrt`, by its change-point search); its row also
+//! reports the isolation: whether the first named set is the changed one, the delay to naming
+//! exactly that set, the faulty windows naming a parameter that did not change, and the onset
+//! error |τ̂ − τ| at the first window naming parameters.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -18,8 +22,9 @@ use kfml_core::estimator::{Estimator, EstimatorConfig};
 use kfml_core::model::Model;
 use kfml_core::sim::{simulate, Scenario, SimError};
 
-/// The windows of one run and its number of failed fits.
-type RunResult = (Vec<WindowRecord>, u64);
+/// The windows of one run, its number of failed fits and the wall times of its change-point
+/// searches (µs).
+type RunResult = (Vec<WindowRecord>, u64, Vec<f64>);
 
 /// One window of one run.
 #[derive(Debug, Clone)]
@@ -33,6 +38,9 @@ struct WindowRecord {
     /// √diag(I⁻¹) at the true parameters.
     crlb_sd: Vec<Option<f64>>,
     p_true: Vec<f64>,
+    /// The estimator's own decision: the parameters it names and the onset.
+    named: Vec<bool>,
+    onset: Option<f64>,
 }
 
 /// Accuracy of one parameter in one regime.
@@ -86,6 +94,36 @@ pub struct DetectionRow {
     pub named_delay_median: Vec<(String, Option<f64>)>,
     /// Per unchanged parameter: share of faulty windows in which it is (wrongly) named.
     pub misnamed_share: Vec<(String, f64)>,
+    /// The change-point search's isolation (the estimator's own method, when it searches).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub isolation: Option<IsolationRow>,
+}
+
+/// How the change-point search named the fault, over the runs.
+#[derive(Debug, Clone, Serialize)]
+pub struct IsolationRow {
+    /// The parameters that change at the fault.
+    pub changed: Vec<String>,
+    /// Share of runs whose first named set (from the fault on) equals the changed set.
+    pub first_named_correct: f64,
+    /// Median delay from the fault to the first window naming exactly the changed set, seconds.
+    pub correct_delay_median: Option<f64>,
+    /// 95th percentile of that delay.
+    pub correct_delay_p95: Option<f64>,
+    /// Runs that never named exactly the changed set.
+    pub never_correct: usize,
+    /// Share of faulty windows naming a parameter that did not change.
+    pub wrongly_named_share: f64,
+    /// Median |τ̂ − τ| at the first window (from the fault on) naming parameters, seconds.
+    pub onset_error_median: Option<f64>,
+    /// 95th percentile of |τ̂ − τ|.
+    pub onset_error_p95: Option<f64>,
+    /// Change-point searches per run (mean).
+    pub searches_per_run: f64,
+    /// Median wall time of a search, µs.
+    pub search_micros_median: Option<f64>,
+    /// 95th percentile of the search's wall time, µs.
+    pub search_micros_p95: Option<f64>,
 }
 
 /// The evaluation's result.
@@ -138,10 +176,16 @@ fn run_one(
         .as_ref()
         .expect("the simulator records the true parameters");
     let mut out = vec![];
+    let mut search_micros = vec![];
     for k in 0..data.len() {
         let e = est
             .step_data(&data, k, true)
             .expect("simulated samples are valid");
+        if est.searched() {
+            if let Some(s) = est.isolation() {
+                search_micros.push(s.micros as f64);
+            }
+        }
         let Some(fit) = &e.fit else { continue };
         let truth = p_true[k * np..(k + 1) * np].to_vec();
         let crlb_sd = match est.fisher_at(&truth).and_then(|i| i.cholesky()) {
@@ -160,9 +204,11 @@ fn run_one(
             nll_nominal: est.nll_at(&nominal),
             crlb_sd,
             p_true: truth,
+            named: est.fault().deviating.clone(),
+            onset: e.fault.onset,
         });
     }
-    Ok((out, est.failed_fits()))
+    Ok((out, est.failed_fits(), search_micros))
 }
 
 fn percentile(v: &mut [f64], q: f64) -> Option<f64> {
@@ -172,6 +218,57 @@ fn percentile(v: &mut [f64], q: f64) -> Option<f64> {
     v.sort_by(|a, b| a.total_cmp(b));
     let idx = ((v.len() - 1) as f64 * q).round() as usize;
     Some(v[idx])
+}
+
+/// The isolation figures of the estimator's own decision over `runs`, for a fault at `tf`
+/// changing the parameters marked in `changed`.
+fn isolation_row(
+    runs: &[Vec<WindowRecord>],
+    names: &[&str],
+    changed: &[bool],
+    tf: f64,
+    is_faulty: &dyn Fn(&WindowRecord) -> bool,
+    searches: &[usize],
+    search_micros: &mut [f64],
+) -> IsolationRow {
+    let eps = 1e-9;
+    let (mut first_ok, mut never, mut wrong, mut faulty) = (0usize, 0usize, 0usize, 0usize);
+    let (mut delays, mut onset_errors) = (vec![], vec![]);
+    for run in runs {
+        let after: Vec<&WindowRecord> = run.iter().filter(|w| w.t >= tf - eps).collect();
+        if let Some(w) = after.iter().find(|w| w.named.iter().any(|&n| n)) {
+            first_ok += (w.named == changed) as usize;
+            if let Some(onset) = w.onset {
+                onset_errors.push((onset - tf).abs());
+            }
+        }
+        match after.iter().find(|w| w.named == changed) {
+            Some(w) => delays.push(w.t - tf),
+            None => never += 1,
+        }
+        for w in run.iter().filter(|w| is_faulty(w)) {
+            faulty += 1;
+            wrong += w.named.iter().zip(changed).any(|(&n, &c)| n && !c) as usize;
+        }
+    }
+    IsolationRow {
+        changed: names
+            .iter()
+            .zip(changed)
+            .filter(|(_, &c)| c)
+            .map(|(n, _)| n.to_string())
+            .collect(),
+        first_named_correct: first_ok as f64 / runs.len().max(1) as f64,
+        correct_delay_median: percentile(&mut delays.clone(), 0.5),
+        correct_delay_p95: percentile(&mut delays, 0.95),
+        never_correct: never,
+        wrongly_named_share: wrong as f64 / faulty.max(1) as f64,
+        onset_error_median: percentile(&mut onset_errors.clone(), 0.5),
+        onset_error_p95: percentile(&mut onset_errors, 0.95),
+        searches_per_run: searches.iter().sum::<usize>() as f64 / runs.len().max(1) as f64,
+        search_micros_median: percentile(&mut search_micros.to_vec(), 0.5),
+        search_micros_p95: percentile(search_micros, 0.95),
+    }
 }
 
 /// The label of a decision method with its settings.
@@ -223,6 +320,8 @@ pub fn evaluate(
         .flatten()
         .collect();
     let failed_fits = runs.iter().map(|r| r.1).sum();
+    let searches: Vec<usize> = runs.iter().map(|r| r.2.len()).collect();
+    let mut search_micros: Vec<f64> = runs.iter().flat_map(|r| r.2.iter().copied()).collect();
     let runs: Vec<Vec<WindowRecord>> = runs.into_iter().map(|r| r.0).collect();
 
     let names = model.parameter_names();
@@ -314,8 +413,13 @@ pub fn evaluate(
             })
         })
         .collect();
+    // The estimator's own method names by its change-point search (under lrt), not by the
+    // replayed detector's second stage: its rows take the recorded names.
+    let isolates = cfg.estimator.detect.method == Method::Lrt
+        && kfml_core::likelihood::WindowLikelihood::has_exact_gradient(model);
     let mut detection = vec![];
-    for dcfg in &cfg.methods {
+    for (row, dcfg) in cfg.methods.iter().enumerate() {
+        let own = row == 0 && isolates;
         let (mut delays, mut misses, mut fa, mut n_normal) = (vec![], 0usize, 0usize, 0usize);
         let mut named: Vec<Vec<f64>> = vec![vec![]; np];
         let (mut misnamed, mut n_faulty) = (vec![0usize; np], 0usize);
@@ -331,7 +435,10 @@ pub fn evaluate(
                     nominal: &nominal,
                     nll: w.nll_hat.zip(w.nll_nominal),
                 };
-                let st = det.observe(ev);
+                let mut st = det.observe(ev);
+                if own {
+                    st.deviating.clone_from(&w.named);
+                }
                 if is_normal(w) {
                     n_normal += 1;
                     fa += st.active as usize;
@@ -389,7 +496,21 @@ pub fn evaluate(
                     )
                 })
                 .collect(),
+            isolation: None,
         });
+    }
+    if isolates {
+        if let (Some(tf), Some(first_row)) = (t_first, detection.first_mut()) {
+            first_row.isolation = Some(isolation_row(
+                &runs,
+                &names,
+                &changed,
+                tf,
+                &is_faulty,
+                &searches,
+                &mut search_micros,
+            ));
+        }
     }
     Ok(EvalReport {
         scenario: scenario
@@ -463,6 +584,33 @@ impl EvalReport {
                 100.0 * d.false_alarm_rate,
                 named.join(", "),
                 mis.join(", ")
+            );
+        }
+        for d in &self.detection {
+            let Some(i) = &d.isolation else { continue };
+            let _ = writeln!(
+                s,
+                "\nIsolation by change point ({}; changed: {}):\n",
+                d.method,
+                i.changed.join(", ")
+            );
+            let _ = writeln!(s, "| first named set = changed | delay to the correct name median / p95 [s] | never correct | wrongly named faulty windows | onset error median / p95 [s] | searches per run | search µs median / p95 |");
+            let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+            let _ = writeln!(
+                s,
+                "| {:.1} % | {} / {} | {} | {:.2} % | {} / {} | {:.1} | {} / {} |",
+                100.0 * i.first_named_correct,
+                f(i.correct_delay_median),
+                f(i.correct_delay_p95),
+                i.never_correct,
+                100.0 * i.wrongly_named_share,
+                f(i.onset_error_median),
+                f(i.onset_error_p95),
+                i.searches_per_run,
+                i.search_micros_median
+                    .map_or("–".into(), |v| format!("{v:.0}")),
+                i.search_micros_p95
+                    .map_or("–".into(), |v| format!("{v:.0}")),
             );
         }
         s

@@ -1167,6 +1167,7 @@ mod tests {
     const CASE_A: &str = include_str!("../../../config/scenarios/case-a.json");
     const CASE_B: &str = include_str!("../../../config/scenarios/case-b.json");
     const SIGMA_FAULT: &str = include_str!("../../../config/scenarios/sigma-fault.json");
+    const THETA_FAULT: &str = include_str!("../../../config/scenarios/theta-fault.json");
 
     /// A scalar model dx = (−λx + b u) dt + g dW, y = x + v, v ~ N(0, rv).
     fn scalar_model(lambda: f64, b: f64, g: f64, rv: f64) -> Model {
@@ -1357,6 +1358,16 @@ mod tests {
         );
         assert_eq!(s.input, a.input);
         s.validate(&robot()).unwrap();
+        let th = scenario(THETA_FAULT);
+        assert_eq!(
+            th.faults,
+            vec![Fault {
+                t: 12.0,
+                parameters: vec![("theta".into(), 0.8)]
+            }]
+        );
+        assert_eq!((&th.input, th.sample_count()), (&a.input, a.sample_count()));
+        th.validate(&robot()).unwrap();
         // Default substeps: the fine step is at most 1 ms.
         let d = scenario(r#"{"model": "m", "duration": 1, "dt": 0.25}"#);
         assert_eq!(d.substeps, 250);
@@ -1721,5 +1732,9 @@ mod tests {
         assert_eq!((p[2 * 119], p[2 * 119 + 1]), (1.0, 1.0));
         assert_eq!((s.t[120], p[2 * 120], p[2 * 120 + 1]), (12.0, 1.0, 5.0));
         assert_eq!((p[2 * 314], p[2 * 314 + 1]), (1.0, 5.0));
+        let th = simulate(&model, &scenario(THETA_FAULT), 1).unwrap();
+        let p = th.p.as_ref().unwrap();
+        assert_eq!((p[2 * 119], p[2 * 119 + 1]), (1.0, 1.0));
+        assert_eq!((th.t[120], p[2 * 120], p[2 * 120 + 1]), (12.0, 0.8, 1.0));
     }
 }
