@@ -246,8 +246,23 @@ impl Detector {
 
     /// The status without a new window (before the first fit, or after a failed one).
     pub fn status(&self) -> FaultStatus {
+        self.status_with(self.mismatch_flag.active)
+    }
+
+    /// The status as the method's parameter test alone has it, the mismatch flag aside: what
+    /// an inadequate window is reported as where a parameter change explains it (see
+    /// [`judged_mismatch`]). Inactive when only the mismatch flag holds the fault.
+    pub fn parameter_status(&self) -> FaultStatus {
+        let mut st = self.status_with(false);
+        if st.kind.is_none() {
+            st.active = false;
+            st.since = None;
+        }
+        st
+    }
+
+    fn status_with(&self, mismatch: bool) -> FaultStatus {
         let active = self.since.is_some();
-        let mismatch = self.mismatch_flag.active;
         let mut deviating: Vec<bool> = self.flags.iter().map(|f| f.active).collect();
         if mismatch {
             // A model that does not explain the data names no parameter.

@@ -627,6 +627,16 @@ impl Estimator {
     fn isolate(&mut self, nll_hat: f64) {
         self.searched = false;
         let Some(iso) = self.isolator.as_mut() else {
+            if self.fault.kind == Some(FaultKind::Mismatch) {
+                // No change-point search for this model (its A depends on the parameters): an
+                // inadequate window that the parameter test also flags may be one straddling a
+                // change, and is reported as that parameter fault; see the README's limits.
+                let param = self.detector.parameter_status();
+                if param.kind == Some(FaultKind::Parameter) {
+                    self.fault.kind = param.kind;
+                    self.fault.deviating = param.deviating;
+                }
+            }
             return;
         };
         if !self.fault.active {
