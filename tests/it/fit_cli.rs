@@ -135,8 +135,9 @@ fn estimates_follow_the_wire_schema() {
 
 #[test]
 fn fault_events_are_written_offline_as_the_daemon_publishes_them() {
-    // Case a: θ 1 → 1.5 and σ 1 → 10 at t = 10 s; the default decision (lrt) names σ first
-    // (at 10.1 s) and θ with it once the window has seen enough of the fault (10.9 s).
+    // Case a: θ 1 → 1.5 and σ 1 → 10 at t = 10 s; the default decision (lrt) raises the fault
+    // at 10.1 s with its onset at 10.0 s and nothing named yet, then its change-point search
+    // names σ (10.2 s) and both (10.5 s, while the window's p̂ still straddles the change).
     let data = "tests/data/case_a_seed1.data.csv";
     let path = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("fit-faults.jsonl");
     let _ = std::fs::remove_file(&path);
@@ -150,12 +151,13 @@ fn fault_events_are_written_offline_as_the_daemon_publishes_them() {
     let events: Vec<FaultEvent> = parse_lines(&std::fs::read_to_string(&path).unwrap());
     let first = events.first().expect("a fault event");
     assert!(first.active && (10.0..11.0).contains(&first.t), "{first:?}");
+    assert_eq!(first.onset, Some(10.0), "{first:?}");
     let both = events
         .iter()
         .find(|e| e.parameters.contains_key("theta") && e.parameters.contains_key("sigma"))
         .expect("an event naming theta and sigma");
-    assert!((10.0..12.5).contains(&both.t), "{both:?}");
-    assert!(both.parameters["theta"].deviation > 0.1, "{both:?}");
+    assert!((10.0..11.0).contains(&both.t), "{both:?}");
+    assert!(both.parameters["theta"].deviation > 0.05, "{both:?}");
     assert!(both.parameters["sigma"].deviation > 2.0, "{both:?}");
     // Each event is a change of the estimates' decision, at its estimate, with its numbers.
     let mut decision = (false, vec![], None);
@@ -166,8 +168,8 @@ fn fault_events_are_written_offline_as_the_daemon_publishes_them() {
             let ev = &events[seen];
             seen += 1;
             assert_eq!(
-                (ev.stream.as_str(), ev.t, ev.active, ev.kind),
-                ("robot", e.t, e.fault.active, e.fault.kind)
+                (ev.stream.as_str(), ev.t, ev.active, ev.kind, ev.onset),
+                ("robot", e.t, e.fault.active, e.fault.kind, e.fault.onset)
             );
             let named: Vec<&String> = ev.parameters.keys().collect();
             assert_eq!(named, e.fault.parameters.iter().collect::<Vec<_>>());
