@@ -286,16 +286,24 @@ fn a_mismatch_scenario_is_simulated_from_its_truth_model_and_reported_as_mismatc
         .iter()
         .filter(|e| e.adequacy.as_ref().is_some_and(|a| !a.adequate))
     {
-        assert_eq!(
-            e.fault.kind,
-            Some(kfml_core::detect::FaultKind::Mismatch),
-            "t = {}",
-            e.t
-        );
-        assert!(
-            e.fault.active && e.fault.parameters.is_empty(),
-            "t = {}",
-            e.t
-        );
+        // Before the fault at 20 s an inadequate window is a mismatch naming nothing; from it on
+        // it may instead be the parameter fault that a decisive change-point hypothesis explains
+        // (then with the search's onset).
+        let explained = e.t >= 20.0
+            && e.fault.kind == Some(kfml_core::detect::FaultKind::Parameter)
+            && e.fault.onset.is_some();
+        if !explained {
+            assert_eq!(
+                e.fault.kind,
+                Some(kfml_core::detect::FaultKind::Mismatch),
+                "t = {}",
+                e.t
+            );
+            assert!(
+                e.fault.active && e.fault.parameters.is_empty(),
+                "t = {}",
+                e.t
+            );
+        }
     }
 }
