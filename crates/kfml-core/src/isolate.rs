@@ -585,7 +585,7 @@ pub fn split_standardised(
     {
         let mut observe = |o: &Observed<'_>| {
             if o.in_nll && o.sample < j {
-                e.extend(o.standardised());
+                o.push_standardised(&mut e);
             }
         };
         lik.nll_observed(
@@ -598,7 +598,7 @@ pub fn split_standardised(
         )?;
     }
     let (sub, prior_j) = after_part(span, &ws.trace, j, m, r);
-    let mut observe = |o: &Observed<'_>| e.extend(o.standardised());
+    let mut observe = |o: &Observed<'_>| o.push_standardised(&mut e);
     lik.nll_observed(model, &hyp.after, &prior_j, sub, None, &mut observe)?;
     Ok(e)
 }

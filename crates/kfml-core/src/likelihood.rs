@@ -117,16 +117,7 @@ impl WindowLikelihood {
             let which = of.map_or(i, |o| o[i]);
             model.derivatives_into(p, which, &mut self.scratch, &mut self.dsys[i]);
         }
-        // Discretise every distinct interval of the span once, then run the pass.
-        self.used = 0;
-        if let Some((t, _)) = &prior.predict_from {
-            if let Some(&t0) = span.t.first() {
-                self.discrete_with_derivatives(dt_key(t0 - t), k);
-            }
-        }
-        for w in span.t.windows(2) {
-            self.discrete_with_derivatives(dt_key(w[1] - w[0]), k);
-        }
+        self.discretise_span(prior, span, k);
         let pass = Pass {
             sys: &self.sys,
             dsys: &self.dsys,
@@ -190,11 +181,24 @@ impl WindowLikelihood {
         &self.sys
     }
 
-    /// Discretises the interval `key` at the current p unless it is already among the used
-    /// entries of `steps`.
-    fn discrete(&mut self, key: i64) {
-        if self.find(key).is_none() {
-            self.next_slot(key);
+    /// Discretises every distinct sampling interval of the span (and the prior's time update to
+    /// its first sample) once at the current p, into the first entries of `steps`; with `k > 0`
+    /// also their derivatives by the `k` parameters of `dsys`, into `dsteps`.
+    fn discretise_span(&mut self, prior: &WindowPrior, span: Span<'_>, k: usize) {
+        self.used = 0;
+        let lead = prior
+            .predict_from
+            .as_ref()
+            .zip(span.t.first())
+            .map(|((t, _), &t0)| t0 - t);
+        let intervals = span.t.windows(2).map(|w| w[1] - w[0]);
+        for dt in lead.into_iter().chain(intervals) {
+            let key = dt_key(dt);
+            if k > 0 {
+                self.discrete_with_derivatives(key, k);
+            } else if self.find(key).is_none() {
+                self.next_slot(key);
+            }
         }
     }
 
@@ -239,15 +243,7 @@ impl WindowLikelihood {
         observe: Option<&'a mut dyn FnMut(&Observed<'_>)>,
     ) -> Result<f64, FilterError> {
         model.matrices_into(p, &mut self.scratch, &mut self.sys);
-        self.used = 0;
-        if let Some((t, _)) = &prior.predict_from {
-            if let Some(&t0) = span.t.first() {
-                self.discrete(dt_key(t0 - t));
-            }
-        }
-        for w in span.t.windows(2) {
-            self.discrete(dt_key(w[1] - w[0]));
-        }
+        self.discretise_span(prior, span, 0);
         let pass = Pass {
             sys: &self.sys,
             dsys: &[],
