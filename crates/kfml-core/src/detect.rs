@@ -132,10 +132,11 @@ pub struct WindowEvidence<'a> {
     pub adequacy: Option<&'a Adequacy>,
 }
 
-/// **The mismatch rule**: whether a window is reported as a model mismatch rather than as a
-/// parameter fault. Today: the model at p̂ fails the adequacy test. This is the one place of the
-/// rule: an alternative explanation of an inadequate window — a parameter change inside it,
-/// which no constant p̂ fits either — is to be weighed here, from further fields of `ev`.
+/// **The mismatch rule's first half**: whether the detector's mismatch flag fires on a window —
+/// the model at p̂ fails the adequacy test. The change-point search, which runs only once a
+/// fault is raised, is the alternative explanation: the estimator turns a mismatch into a
+/// parameter fault when a decisive change-point hypothesis explains the window (see
+/// `Estimator::isolate`), or, for a model without a search, when the parameter test flags it.
 pub fn judged_mismatch(ev: &WindowEvidence<'_>) -> bool {
     ev.adequacy.is_some_and(|a| !a.adequate)
 }
