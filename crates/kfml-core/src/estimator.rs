@@ -23,14 +23,18 @@ use std::sync::Arc;
 use indexmap::IndexMap;
 use nalgebra::DVector;
 
+use crate::baseline::{Baseline, BaselineChoice, BaselineError, EvidenceScratch, Learner};
 use crate::detect::{DetectConfig, Detector, FaultStatus, WindowEvidence};
 use crate::discretize::{dt_key, Discrete, Discretizer, Hold};
 use crate::filter::{self, Gaussian};
 use crate::fit::{fit_window, FitError, FitOptions, FitResult};
 use crate::likelihood::{Span, Trace, WindowLikelihood, WindowPrior};
-use crate::model::{Model, SystemMatrices};
+use crate::model::{Domain, Model, SystemMatrices};
+use crate::settings::EstimatorSettings;
 use crate::smoother;
-use crate::wire::{Estimate, FaultSummary, FitInfo, Smoothed, StateEstimate, WindowInfo};
+use crate::wire::{
+    BaselineStatus, Estimate, FaultSummary, FitInfo, Smoothed, StateEstimate, WindowInfo,
+};
 
 /// Where the window filter's prior comes from (SPEC §3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -88,6 +92,12 @@ pub struct EstimatorConfig {
     /// A time gap longer than this many median sampling intervals (of the samples in the
     /// buffer) resets the window: fits resume once N samples after the gap are in; 0 = never.
     pub max_gap: f64,
+    /// What the decision tests against ([`crate::baseline`]).
+    pub baseline: BaselineChoice,
+    /// How long a stream learns its baseline, seconds (`BaselineChoice::Learn`).
+    pub baseline_s: f64,
+    /// The baseline of a `BaselineChoice::File`, loaded by the shell (the core reads no file).
+    pub reference: Option<Arc<Baseline>>,
 }
 
 /// Default [`EstimatorConfig::max_gap`]: 50 median sampling intervals (5 s at dt = 0.1 s).
@@ -105,6 +115,9 @@ impl Default for EstimatorConfig {
             smooth: true,
             hold: Hold::Zoh,
             max_gap: DEFAULT_MAX_GAP,
+            baseline: BaselineChoice::Nominal,
+            baseline_s: crate::baseline::DEFAULT_BASELINE_S,
+            reference: None,
         }
     }
 }
@@ -267,6 +280,24 @@ pub struct Estimator {
     restart_filter: bool,
     /// Scratch for the median sampling interval.
     dts: Vec<f64>,
+    /// What the decision tests against.
+    baseline: BaselineState,
+    /// The baseline learnt with the last step, until taken ([`Estimator::take_learnt`]).
+    learnt_now: Option<Arc<Baseline>>,
+    /// The parameters' domains (the baseline's coordinates).
+    domains: Vec<Domain>,
+    evidence: EvidenceScratch,
+}
+
+/// The decision's reference.
+#[derive(Debug, Clone)]
+enum BaselineState {
+    /// The model file's nominal values.
+    Nominal,
+    /// Learning: no fault is raised.
+    Learning(Box<Learner>),
+    /// Testing against a baseline (learnt here, reloaded, or from a file).
+    Using(Arc<Baseline>, BaselineStatus),
 }
 
 /// The filter over the whole stream, with the latest estimate.
@@ -313,9 +344,112 @@ impl Estimator {
             update_failures: 0,
             restart_filter: false,
             dts: Vec::new(),
+            baseline: BaselineState::Nominal,
+            learnt_now: None,
+            domains: model.parameters.iter().map(|p| p.domain).collect(),
+            evidence: EvidenceScratch::default(),
             model,
             cfg,
         }
+        .with_configured_baseline()
+    }
+
+    /// The baseline state the settings ask for.
+    fn with_configured_baseline(mut self) -> Self {
+        self.baseline = match (&self.cfg.baseline, &self.cfg.reference) {
+            (BaselineChoice::Nominal, _) => BaselineState::Nominal,
+            (BaselineChoice::File(_), Some(b)) => {
+                BaselineState::Using(b.clone(), BaselineStatus::File)
+            }
+            // A file the shell did not load (it always does): learn rather than test nominal.
+            (BaselineChoice::Learn, _) | (BaselineChoice::File(_), None) => {
+                BaselineState::Learning(Box::new(self.new_learner()))
+            }
+        };
+        self
+    }
+
+    fn new_learner(&self) -> Learner {
+        Learner::new(&self.model, self.cfg.window, self.cfg.baseline_s)
+    }
+
+    /// Where the decision's reference stands (the estimates' `baseline`).
+    pub fn baseline_status(&self) -> BaselineStatus {
+        match &self.baseline {
+            BaselineState::Nominal => BaselineStatus::Nominal,
+            BaselineState::Learning(_) => BaselineStatus::Learning,
+            BaselineState::Using(_, s) => *s,
+        }
+    }
+
+    /// The baseline the decision tests against, once there is one.
+    pub fn baseline(&self) -> Option<&Arc<Baseline>> {
+        match &self.baseline {
+            BaselineState::Using(b, _) => Some(b),
+            _ => None,
+        }
+    }
+
+    /// The values p̂ is tested against: the baseline's reference, else the model's nominal.
+    pub fn reference(&self) -> Vec<f64> {
+        match &self.baseline {
+            BaselineState::Using(b, _) => b.reference(),
+            _ => self.model.nominal(),
+        }
+    }
+
+    /// The learner, while learning (to feed it further named statistics of a window).
+    pub fn learner_mut(&mut self) -> Option<&mut Learner> {
+        match &mut self.baseline {
+            BaselineState::Learning(l) => Some(l),
+            _ => None,
+        }
+    }
+
+    /// Tests against `baseline` from the next window on (`status`: learnt or file); the
+    /// decision starts afresh.
+    pub fn use_baseline(&mut self, baseline: Arc<Baseline>, status: BaselineStatus) {
+        self.baseline = BaselineState::Using(baseline, status);
+        self.reset_decision();
+    }
+
+    /// Learns the baseline anew from the next sample on (after a repair); the decision starts
+    /// afresh and no fault is raised until it is learnt.
+    pub fn relearn(&mut self) {
+        self.baseline = BaselineState::Learning(Box::new(self.new_learner()));
+        self.learnt_now = None;
+        self.reset_decision();
+    }
+
+    /// Ends learning now with the windows collected so far (`kfml calibrate` over a whole
+    /// file); the baseline is then in use.
+    pub fn finish_learning(&mut self) -> Result<Arc<Baseline>, BaselineError> {
+        let BaselineState::Learning(l) = &self.baseline else {
+            return self
+                .baseline()
+                .cloned()
+                .ok_or(BaselineError::TooFewWindows {
+                    windows: 0,
+                    effective: 0.0,
+                });
+        };
+        let b = Arc::new(l.finish(EstimatorSettings::from(&self.cfg))?);
+        self.baseline = BaselineState::Using(b.clone(), BaselineStatus::Learnt);
+        Ok(b)
+    }
+
+    /// The baseline learnt with the last step, once (to publish and store it).
+    pub fn take_learnt(&mut self) -> Option<Arc<Baseline>> {
+        self.learnt_now.take()
+    }
+
+    fn reset_decision(&mut self) {
+        let k = self.model.n_params();
+        self.detector = self.cfg.detector(self.cfg.detect.clone(), k);
+        self.fault = FaultStatus {
+            deviating: vec![false; k],
+            ..Default::default()
+        };
     }
 
     /// The same estimator with its likelihood on the heap-matrix path only (no stack kernel), to
@@ -410,6 +544,9 @@ impl Estimator {
         }
         let seq = self.seq;
         self.seq += 1;
+        if let BaselineState::Learning(l) = &mut self.baseline {
+            l.sample(t);
+        }
 
         let full = seq + 1 >= self.segment_start + n_win as u64;
         self.fit_error = None;
@@ -440,7 +577,9 @@ impl Estimator {
             // The window filter at p̂: its state at t, the smoother and (for lrt) NLL(p_nominal).
             window_state = self.window_pass();
             // A failed fit keeps the last decision: there is no new evidence.
-            if accepted {
+            if accepted && self.learn_or_test(t, seq) {
+                // Learning, or tested against the baseline.
+            } else if accepted {
                 let nominal = self.model.nominal();
                 let nll_nominal = if self.detector.needs_nominal_nll() {
                     self.nll_at(&nominal)
@@ -519,7 +658,48 @@ impl Estimator {
                 t_start,
             },
             input_held: false,
+            baseline: self.baseline_status(),
         })
+    }
+
+    /// The decision of an accepted window under a baseline: while learning the window is
+    /// collected (no fault), once learnt it is tested against the baseline. Returns false under
+    /// `nominal` (the caller tests against the model's nominal values).
+    fn learn_or_test(&mut self, t: f64, seq: u64) -> bool {
+        if let BaselineState::Learning(l) = &mut self.baseline {
+            let learnt = if l.done(t) {
+                l.finish(EstimatorSettings::from(&self.cfg)).ok()
+            } else {
+                None
+            };
+            match learnt {
+                Some(b) => {
+                    let b = Arc::new(b);
+                    self.learnt_now = Some(b.clone());
+                    self.baseline = BaselineState::Using(b, BaselineStatus::Learnt);
+                }
+                None => {
+                    l.window(seq, t, &self.p_hat, &self.std);
+                    return true;
+                }
+            }
+        }
+        let BaselineState::Using(b, _) = &self.baseline else {
+            return false;
+        };
+        let nominal = self.model.nominal();
+        let ev = WindowEvidence {
+            t,
+            estimate: &self.p_hat,
+            std: &self.std,
+            nominal: &nominal,
+            nll: None,
+        };
+        let method = self.cfg.detect.method;
+        if let Some(ev) = b.evidence(method, &self.domains, ev, &mut self.evidence) {
+            self.fault = self.detector.observe(ev);
+        }
+        true
     }
 
     /// [`Estimator::step`] on sample `k` of a data set (of this estimator's model).
@@ -840,6 +1020,103 @@ mod tests {
             );
             assert!(worst.0 < 1e-3, "case {case}: {worst:?}");
         }
+    }
+
+    #[test]
+    fn a_learnt_baseline_absorbs_the_zoh_model_error_of_case_b() {
+        // Case b held by zoh: the sinusoid held over 0.1 s is a model error, and the LRT against
+        // nominal alarms on many normal windows. Learning 8 s: no fault while learning, none in
+        // the normal windows after it, the fault at 10 s raised within 1 s.
+        let data = case_data("b");
+        let base = EstimatorConfig {
+            window: 10,
+            hold: Hold::Zoh,
+            ..Default::default()
+        };
+        let nominal = run(&data, base.clone());
+        let learn = run(
+            &data,
+            EstimatorConfig {
+                baseline: BaselineChoice::Learn,
+                baseline_s: 8.0,
+                ..base
+            },
+        );
+        let normal = |e: &&Estimate| e.fit.is_some() && e.t < 10.0 - 1e-9;
+        let alarms = |es: &[Estimate], from: f64| {
+            es.iter()
+                .filter(normal)
+                .filter(|e| e.t >= from && e.fault.active)
+                .count()
+        };
+        assert!(alarms(&nominal, 0.0) >= 10, "{}", alarms(&nominal, 0.0));
+        for e in &learn {
+            let learning = e.t < 8.0 - 1e-9;
+            let want = if learning {
+                BaselineStatus::Learning
+            } else {
+                BaselineStatus::Learnt
+            };
+            assert_eq!(e.baseline, want, "t = {}", e.t);
+            if learning {
+                assert!(!e.fault.active, "t = {}", e.t);
+            }
+        }
+        assert_eq!(alarms(&learn, 8.0), 0);
+        let first = learn
+            .iter()
+            .find(|e| e.t >= 10.0 - 1e-9 && e.fault.active)
+            .expect("the fault is raised");
+        assert!(first.t <= 11.0, "raised at {}", first.t);
+        // Nominal mode: the estimate leaves the field out.
+        let j = serde_json::to_value(&nominal[50]).unwrap();
+        assert!(j.get("baseline").is_none());
+        assert_eq!(
+            serde_json::to_value(&learn[50]).unwrap()["baseline"],
+            "learning"
+        );
+    }
+
+    #[test]
+    fn relearning_starts_over_and_a_given_baseline_is_used_at_once() {
+        let data = case_data("b");
+        let cfg = EstimatorConfig {
+            window: 10,
+            baseline: BaselineChoice::Learn,
+            baseline_s: 3.0,
+            ..Default::default()
+        };
+        let model = Arc::new(robot());
+        let mut est = Estimator::new("s", model.clone(), cfg.clone());
+        let mut learnt = None;
+        for k in 0..60 {
+            est.step_data(&data, k, true).unwrap();
+            if let Some(b) = est.take_learnt() {
+                assert!(learnt.is_none(), "learnt once");
+                learnt = Some(b);
+            }
+        }
+        let b = learnt.expect("learnt within 6 s");
+        assert_eq!(est.baseline_status(), BaselineStatus::Learnt);
+        assert!(b.learning.t_end < 3.0 && b.windows > 10, "{:?}", b.learning);
+        assert_eq!(b.settings.window, Some(10));
+        est.relearn();
+        let e = est.step_data(&data, 60, true).unwrap();
+        assert_eq!(e.baseline, BaselineStatus::Learning);
+        assert!(!e.fault.active);
+        // A given baseline is in force from the first window.
+        let mut given = Estimator::new(
+            "s",
+            model,
+            EstimatorConfig {
+                baseline: BaselineChoice::File("b.json".into()),
+                reference: Some(b.clone()),
+                ..cfg
+            },
+        );
+        let e = given.step_data(&data, 0, true).unwrap();
+        assert_eq!(e.baseline, BaselineStatus::File);
+        assert_eq!(given.reference(), b.reference());
     }
 
     #[test]

@@ -30,6 +30,8 @@
 //! - [`fit`]: BFGS (argmin) over unconstrained coordinates, standard errors from the Hessian;
 //! - [`smoother`]: the RTS smoother over the window;
 //! - [`detect`]: the fault decision (the paper's threshold rule, Wald, likelihood ratio);
+//! - [`baseline`]: a stream's learnt healthy baseline — the reference parameters and spread the
+//!   decision tests against instead of the model file's nominal values;
 //! - [`estimator`]: one stream — window, running filter, window prior, warm start → [`wire::Estimate`];
 //! - [`monitor`]: the stream's outputs as values — estimates with their `seq` and fault events;
 //! - [`sink`]: where outputs go — the [`sink::OutputSink`] trait and the JSON-lines writer;
@@ -65,6 +67,7 @@
 // evaluation), and index loops over matrix dimensions read like the equations they implement.
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
 
+pub mod baseline;
 pub mod data;
 pub mod detect;
 pub mod discretize;

@@ -3,8 +3,11 @@
 //! measurement gives its [`Estimate`] and, when the decision changed, the [`FaultEvent`] — the
 //! payloads of `<prefix>/<stream>/estimate` and `<prefix>/<stream>/fault` and of `kfml fit`.
 
+use std::sync::Arc;
+
 use indexmap::IndexMap;
 
+use crate::baseline::Baseline;
 use crate::data::DataSet;
 use crate::estimator::{Estimator, SampleError};
 use crate::model::Model;
@@ -17,6 +20,8 @@ pub struct Output {
     pub estimate: Estimate,
     /// The fault event, when the decision (active, or the deviating set) changed with it.
     pub fault: Option<FaultEvent>,
+    /// The stream's baseline, when it was learnt with this measurement.
+    pub baseline: Option<Arc<Baseline>>,
 }
 
 /// One stream: its [`Estimator`], the `seq` of its measurements before the estimator's last
@@ -45,6 +50,12 @@ impl Monitor {
         &self.estimator
     }
 
+    /// The current estimator, to change its baseline ([`Estimator::relearn`],
+    /// [`Estimator::use_baseline`]).
+    pub fn estimator_mut(&mut self) -> &mut Estimator {
+        &mut self.estimator
+    }
+
     /// Number of accepted measurements of the stream, over every restart (the next `seq`).
     pub fn accepted(&self) -> u64 {
         self.seq_base + self.estimator.accepted()
@@ -71,7 +82,12 @@ impl Monitor {
         estimate.seq += self.seq_base;
         estimate.input_held = input_held;
         let fault = self.fault_change(&estimate);
-        Ok(Output { estimate, fault })
+        let baseline = self.estimator.take_learnt();
+        Ok(Output {
+            estimate,
+            fault,
+            baseline,
+        })
     }
 
     /// [`Monitor::step`] on sample `k` of a data set (its input is fresh), fitted.
@@ -93,7 +109,12 @@ impl Monitor {
             return None;
         }
         self.decision = (e.fault.active, e.fault.parameters.clone());
-        Some(fault_event(self.estimator.model(), e))
+        let reference = self.estimator.baseline().map(|b| b.reference());
+        Some(fault_event_against(
+            self.estimator.model(),
+            reference.as_deref(),
+            e,
+        ))
     }
 }
 
@@ -101,17 +122,26 @@ impl Monitor {
 /// estimate, nominal value and relative deviation (p̂ − nominal) / |nominal| (p̂ − nominal where
 /// the nominal value is 0).
 pub fn fault_event(model: &Model, e: &Estimate) -> FaultEvent {
+    fault_event_against(model, None, e)
+}
+
+/// [`fault_event`] with the deviation taken against `reference` (a learnt baseline's values in
+/// the model's parameter order), which the event then carries; against nominal without one.
+pub fn fault_event_against(model: &Model, reference: Option<&[f64]>, e: &Estimate) -> FaultEvent {
     let parameters: IndexMap<String, ParameterDeviation> = e
         .fault
         .parameters
         .iter()
         .filter_map(|name| {
-            let p = model.parameters.iter().find(|p| &p.name == name)?;
+            let i = model.parameters.iter().position(|p| &p.name == name)?;
+            let p = &model.parameters[i];
             let estimate = *e.parameters.get(name)?;
-            let deviation = if p.nominal != 0.0 {
-                (estimate - p.nominal) / p.nominal.abs()
+            let against = reference.and_then(|r| r.get(i).copied());
+            let base = against.unwrap_or(p.nominal);
+            let deviation = if base != 0.0 {
+                (estimate - base) / base.abs()
             } else {
-                estimate - p.nominal
+                estimate - base
             };
             Some((
                 name.clone(),
@@ -119,6 +149,7 @@ pub fn fault_event(model: &Model, e: &Estimate) -> FaultEvent {
                     estimate,
                     nominal: p.nominal,
                     deviation,
+                    reference: against,
                 },
             ))
         })

@@ -9,6 +9,7 @@
 //! comment is the flag's help. Facts that follow from the settings (the threshold rule's history
 //! is the window N) are derived by the estimator ([`EstimatorConfig::detector`]), never set.
 
+use crate::baseline::BaselineChoice;
 use crate::detect::Method;
 use crate::discretize::Hold;
 use crate::estimator::{EstimatorConfig, PriorMode};
@@ -71,6 +72,13 @@ pub struct EstimatorSettings {
     /// A time gap longer than this many median sampling intervals resets the window (0 = never).
     #[cfg_attr(feature = "clap", arg(long))]
     pub max_gap: Option<f64>,
+    /// What the decision tests p̂ against: `nominal` (the model file), `learn` (learn each
+    /// stream's healthy baseline from its first --baseline-s seconds) or a baseline FILE.
+    #[cfg_attr(feature = "clap", arg(long, value_name = "nominal|learn|FILE"))]
+    pub baseline: Option<BaselineChoice>,
+    /// How long a stream learns its baseline, seconds (with `--baseline learn`).
+    #[cfg_attr(feature = "clap", arg(long, value_name = "S"))]
+    pub baseline_s: Option<f64>,
 }
 
 /// A setting whose value the estimator cannot run with.
@@ -140,6 +148,12 @@ impl EstimatorSettings {
                 format!("{v} must be a number ≥ 0 (0 = never reset)"),
             );
         }
+        if let Some(v) = self.baseline_s.filter(|v| !(v.is_finite() && *v > 0.0)) {
+            fail(
+                "baseline_s",
+                format!("{v} must be a positive number of seconds"),
+            );
+        }
         bad
     }
 
@@ -166,6 +180,14 @@ impl EstimatorSettings {
         set(&mut base.smooth, &self.smooth);
         set(&mut base.hold, &self.hold);
         set(&mut base.max_gap, &self.max_gap);
+        if let Some(b) = &self.baseline {
+            if *b != base.baseline {
+                // A baseline loaded for another choice does not belong to this one.
+                base.reference = None;
+            }
+            base.baseline = b.clone();
+        }
+        set(&mut base.baseline_s, &self.baseline_s);
         base
     }
 }
@@ -188,6 +210,8 @@ impl From<&EstimatorConfig> for EstimatorSettings {
             smooth: Some(cfg.smooth),
             hold: Some(cfg.hold),
             max_gap: Some(cfg.max_gap),
+            baseline: Some(cfg.baseline.clone()),
+            baseline_s: Some(cfg.baseline_s),
         }
     }
 }
@@ -230,7 +254,21 @@ mod tests {
 
     #[test]
     fn every_bad_value_is_named_by_its_key() {
-        let cases: [(EstimatorSettings, &str); 13] = [
+        let cases: [(EstimatorSettings, &str); 15] = [
+            (
+                EstimatorSettings {
+                    baseline_s: Some(0.0),
+                    ..Default::default()
+                },
+                "baseline_s",
+            ),
+            (
+                EstimatorSettings {
+                    baseline_s: Some(f64::NAN),
+                    ..Default::default()
+                },
+                "baseline_s",
+            ),
             (
                 EstimatorSettings {
                     window: Some(0),
@@ -368,6 +406,12 @@ mod tests {
         let e = serde_json::from_str::<EstimatorSettings>(r#"{"windw": 3}"#).unwrap_err();
         assert!(e.to_string().contains("windw"), "{e}");
         let all = serde_json::to_value(EstimatorSettings::default()).unwrap();
-        assert_eq!(all.as_object().unwrap().len(), 14);
+        assert_eq!(all.as_object().unwrap().len(), 16);
+        let s: EstimatorSettings =
+            serde_json::from_str(r#"{"baseline": "learn", "baseline_s": 8}"#).unwrap();
+        assert_eq!(s.baseline, Some(BaselineChoice::Learn));
+        assert_eq!(s.baseline_s, Some(8.0));
+        let s: EstimatorSettings = serde_json::from_str(r#"{"baseline": "b.json"}"#).unwrap();
+        assert_eq!(s.baseline, Some(BaselineChoice::File("b.json".into())));
     }
 }

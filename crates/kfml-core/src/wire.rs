@@ -31,6 +31,32 @@ pub struct Estimate {
     /// True when the measurement was processed without a fresh input (the last one was held).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub input_held: bool,
+    /// What the decision tests against: absent for the model file's nominal values, else
+    /// `learning` (no fault is raised), `learnt` or `file` ([`BaselineStatus`]).
+    #[serde(default, skip_serializing_if = "BaselineStatus::is_nominal")]
+    pub baseline: BaselineStatus,
+}
+
+/// Where the decision's reference stands (an estimate's `baseline`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BaselineStatus {
+    /// The model file's nominal values (the field is left out of the estimate).
+    #[default]
+    Nominal,
+    /// Learning this stream's baseline: no fault is raised.
+    Learning,
+    /// Tested against the baseline learnt on this stream (also after a restart reloaded it).
+    Learnt,
+    /// Tested against a baseline given as a file (`--baseline FILE`).
+    File,
+}
+
+impl BaselineStatus {
+    /// Whether this is [`BaselineStatus::Nominal`] (then the estimate leaves the field out).
+    pub fn is_nominal(&self) -> bool {
+        *self == BaselineStatus::Nominal
+    }
 }
 
 /// The fault part of an estimate.
@@ -113,8 +139,11 @@ pub struct ParameterDeviation {
     pub estimate: f64,
     /// The nominal value.
     pub nominal: f64,
-    /// (p̂ − nominal) / |nominal|.
+    /// (p̂ − nominal) / |nominal|, or against the reference when there is one.
     pub deviation: f64,
+    /// The learnt baseline's reference value, when the decision tests against one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference: Option<f64>,
 }
 
 /// An input sample, received on `<prefix>/<stream>/input`.
