@@ -709,14 +709,15 @@ mod tests {
 
     #[test]
     fn the_scores_hold_their_false_alarm_rate_on_data_like_the_learning_period() {
-        // Many learning periods of 80 windows (N = 10: 8.9 effective) with an excess 3× the
-        // fits' own error, each tested on 2000 fresh windows: the joint test at α = 1e-2 fires
-        // on about 1 % of them, over the learning periods (the predictive rule), not 10 % as a
-        // plug-in threshold would on so few effective windows.
+        // 60 learning periods of 80 windows (N = 10: 8.9 effective) with an excess 3× the fits'
+        // own error, each tested on 2000 fresh windows at α = 1e-2. The predictive rule fires on
+        // 0.43 % of them (at most α: the Welch degrees of freedom count the reference's own
+        // uncertainty as learnt, which errs on the safe side); the plug-in rule (the learnt
+        // variance taken as exact, χ²₂) on 1.8 %, about twice α.
         let model = robot();
         let domains: Vec<Domain> = model.parameters.iter().map(|p| p.domain).collect();
         let crit = ChiSquared::new(2.0).unwrap().inverse_cdf(0.99);
-        let (mut fired, mut total) = (0usize, 0usize);
+        let (mut fired, mut plug_in, mut total) = (0usize, 0usize, 0usize);
         for seed in 0..60 {
             let l = learner_with(0.01, 0.03, 10, 80, 100 + seed);
             let b = l.finish(EstimatorSettings::default()).unwrap();
@@ -725,12 +726,21 @@ mod tests {
                 let std: Vec<Option<f64>> = o.std.iter().map(|&s| Some(s)).collect();
                 let s = b.score(&domains, &o.p, &std).unwrap();
                 fired += (s.statistic > crit) as usize;
+                let w: f64 = b
+                    .parameters
+                    .values()
+                    .zip(o.z.iter().zip(&o.var))
+                    .map(|(p, (z, v))| (z - p.z_reference).powi(2) / (v + p.z_excess_var))
+                    .sum();
+                plug_in += (w > crit) as usize;
                 total += 1;
             }
         }
         let rate = fired as f64 / total as f64;
-        eprintln!("false-alarm rate at α = 1e-2 over fresh windows: {rate}");
-        assert!((0.004..0.02).contains(&rate), "false-alarm rate {rate}");
+        let plug_in = plug_in as f64 / total as f64;
+        eprintln!("false-alarm rate at α = 1e-2: predictive {rate}, plug-in {plug_in}");
+        assert!((0.002..=0.01).contains(&rate), "predictive {rate}");
+        assert!(plug_in > 0.015, "plug-in {plug_in}");
     }
 
     #[test]
