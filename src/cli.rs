@@ -9,7 +9,9 @@ use std::path::Path;
 
 use anyhow::{bail, Result};
 
+use kfml_core::baseline::BaselineChoice;
 use kfml_core::estimator::EstimatorConfig;
+use kfml_core::model::Model;
 use kfml_core::settings::{InvalidSetting, SECTION};
 use kfml_core::sim::Scenario;
 
@@ -76,10 +78,26 @@ pub fn estimator_config(
     Ok(cfg)
 }
 
+/// Loads the baseline file of `--baseline FILE` (or the config file's `estimator.baseline`) into
+/// `cfg`, checked against `model` and the window; nothing to do for `nominal` and `learn`. The
+/// error names the file (a usage error).
+pub fn load_baseline(cfg: &mut EstimatorConfig, model: &Model) -> Result<()> {
+    if let BaselineChoice::File(path) = &cfg.baseline {
+        if cfg.reference.is_none() {
+            let b = kfml_io::files::load_baseline(Path::new(path), model, cfg.window)
+                .map_err(|e| e.context("--baseline (estimator.baseline)"))?;
+            cfg.reference = Some(b);
+        }
+    }
+    Ok(())
+}
+
 /// The estimator's config of a scenario run (`kfml demo`, `kfml eval`): the scenario's
-/// suggestions (window, input hold), then the flags over them.
+/// suggestions (window, input hold), then the flags over them, with a baseline file loaded for
+/// `model`.
 pub fn scenario_estimator_config(
     scenario: &Scenario,
+    model: &Model,
     flags: &EstimatorSettings,
 ) -> Result<EstimatorConfig> {
     let suggested = EstimatorSettings {
@@ -87,10 +105,12 @@ pub fn scenario_estimator_config(
         hold: scenario.hold,
         ..EstimatorSettings::default()
     };
-    estimator_config(&[
+    let mut cfg = estimator_config(&[
         (SettingsOrigin::Scenario(&scenario.origin), &suggested),
         (SettingsOrigin::Flags, flags),
-    ])
+    ])?;
+    load_baseline(&mut cfg, model)?;
+    Ok(cfg)
 }
 
 #[cfg(test)]

@@ -37,6 +37,8 @@
 //!   [`crate::service::wakeup`]): at low sample rates it halves the added latency on a VM, at
 //!   the price of idle CPUs polling (default null: no request);
 //! - `zenoh_config` — a Zenoh config file (JSON5) used when `--zenoh-config` is not given;
+//! - `baseline_dir` — a folder where each stream's learnt baseline is written (`<stream>.json`)
+//!   and from which the baselines are reloaded at start (default null: not stored);
 //! - `estimator` — the estimator settings, [`EstimatorSettings`]: the keys are its fields and
 //!   are also the estimator flags (`alpha_name`, `--alpha-name`); unset keys keep
 //!   [`EstimatorConfig::default`] (the README's configuration table lists the defaults, and
@@ -132,6 +134,8 @@ pub struct ConfigFile {
     pub cpu_latency_us: Option<u32>,
     /// Zenoh config file, relative to the config file's directory.
     pub zenoh_config: Option<PathBuf>,
+    /// Folder of the streams' baselines, relative to the config file's directory.
+    pub baseline_dir: Option<PathBuf>,
     /// Estimator settings.
     #[serde(default)]
     pub estimator: EstimatorSettings,
@@ -149,6 +153,10 @@ impl ConfigFile {
         let dir = path.parent().unwrap_or(Path::new(""));
         file.model = file.model.map(|p| dir.join(p));
         file.zenoh_config = file.zenoh_config.map(|p| dir.join(p));
+        file.baseline_dir = file.baseline_dir.map(|p| dir.join(p));
+        if let Some(kfml_core::baseline::BaselineChoice::File(p)) = &mut file.estimator.baseline {
+            *p = dir.join(&*p).display().to_string();
+        }
         Ok(file)
     }
 }
@@ -200,6 +208,10 @@ pub struct ServeArgs {
     /// /dev/cpu_dma_latency, root needed): lower latency at low rates, idle CPUs poll.
     #[arg(long, value_name = "US")]
     pub cpu_latency_us: Option<u32>,
+    /// Write each stream's learnt baseline into this folder (`<stream>.json`) and reload them
+    /// at start, so that a restart does not relearn.
+    #[arg(long, value_name = "DIR")]
+    pub baseline_dir: Option<PathBuf>,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub estimator: EstimatorSettings,
@@ -261,6 +273,8 @@ pub struct ServeConfig {
     pub time_reset_s: f64,
     /// CPU wake-up latency request held while serving, µs (None: no request).
     pub cpu_latency_us: Option<u32>,
+    /// Folder of the streams' baselines (None: not stored).
+    pub baseline_dir: Option<PathBuf>,
     /// The Zenoh session's config.
     pub zenoh: zenoh::Config,
 }
@@ -289,6 +303,7 @@ impl ServeConfig {
             on_time_reset: OnTimeReset::default(),
             time_reset_s: DEFAULT_TIME_RESET_S,
             cpu_latency_us: None,
+            baseline_dir: None,
             zenoh,
         }
     }
@@ -313,7 +328,7 @@ impl ServeConfig {
             layers.push((SettingsOrigin::ConfigFile(p), &file.estimator));
         }
         layers.push((SettingsOrigin::Flags, &args.estimator));
-        let estimator = estimator_config(&layers)?;
+        let mut estimator = estimator_config(&layers)?;
         let model_path = match (&args.model, &file.model) {
             (Some(p), _) => p.clone(),
             (None, Some(p)) => p.clone(),
@@ -321,6 +336,7 @@ impl ServeConfig {
         };
         let model = load_model(&model_path)
             .with_context(|| origin("model", args.model.is_some(), "--model"))?;
+        crate::cli::load_baseline(&mut estimator, &model)?;
         let zenoh = args
             .zenoh
             .to_config_with(file.zenoh_config.as_deref())
@@ -366,6 +382,7 @@ impl ServeConfig {
         if let Some(v) = args.cpu_latency_us.or(file.cpu_latency_us) {
             c.cpu_latency_us = Some(v);
         }
+        c.baseline_dir = args.baseline_dir.clone().or(file.baseline_dir.clone());
         c.validate(|field| {
             let flag_set = match field {
                 "prefix" => args.prefix.is_some(),

@@ -114,7 +114,7 @@ impl DemoArgs {
                 (name.to_string(), s, model)
             }
         };
-        let estimator = scenario_estimator_config(&scenario, &self.estimator)?;
+        let estimator = scenario_estimator_config(&scenario, &model, &self.estimator)?;
         if !(self.speed.is_finite() && self.speed >= 0.0) {
             bail!("--speed {}: must be a number ≥ 0", self.speed);
         }

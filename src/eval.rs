@@ -13,13 +13,15 @@ use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
 
+use kfml_core::baseline::{Baseline, BaselineChoice, EvidenceScratch};
 use kfml_core::detect::{DetectConfig, Method, WindowEvidence};
 use kfml_core::estimator::{Estimator, EstimatorConfig};
 use kfml_core::model::Model;
 use kfml_core::sim::{simulate, Scenario, SimError};
+use kfml_core::wire::BaselineStatus;
 
-/// The windows of one run and its number of failed fits.
-type RunResult = (Vec<WindowRecord>, u64);
+/// The windows of one run, its number of failed fits and the baseline it tested against.
+type RunResult = (Vec<WindowRecord>, u64, Option<Arc<Baseline>>);
 
 /// One window of one run.
 #[derive(Debug, Clone)]
@@ -33,6 +35,8 @@ struct WindowRecord {
     /// √diag(I⁻¹) at the true parameters.
     crlb_sd: Vec<Option<f64>>,
     p_true: Vec<f64>,
+    /// Whether the stream was learning its baseline (no decision).
+    learning: bool,
 }
 
 /// Accuracy of one parameter in one regime.
@@ -160,9 +164,10 @@ fn run_one(
             nll_nominal: est.nll_at(&nominal),
             crlb_sd,
             p_true: truth,
+            learning: e.baseline == BaselineStatus::Learning,
         });
     }
-    Ok((out, est.failed_fits()))
+    Ok((out, est.failed_fits(), est.baseline().cloned()))
 }
 
 fn percentile(v: &mut [f64], q: f64) -> Option<f64> {
@@ -223,7 +228,12 @@ pub fn evaluate(
         .flatten()
         .collect();
     let failed_fits = runs.iter().map(|r| r.1).sum();
+    let baselines: Vec<Option<Arc<Baseline>>> = runs.iter().map(|r| r.2.clone()).collect();
+    let unlearnt = baselines.iter().filter(|b| b.is_none()).count();
     let runs: Vec<Vec<WindowRecord>> = runs.into_iter().map(|r| r.0).collect();
+    let domains: Vec<kfml_core::model::Domain> =
+        model.parameters.iter().map(|p| p.domain).collect();
+    let mut scratch = EvidenceScratch::default();
 
     let names = model.parameter_names();
     let np = names.len();
@@ -319,7 +329,7 @@ pub fn evaluate(
         let (mut delays, mut misses, mut fa, mut n_normal) = (vec![], 0usize, 0usize, 0usize);
         let mut named: Vec<Vec<f64>> = vec![vec![]; np];
         let (mut misnamed, mut n_faulty) = (vec![0usize; np], 0usize);
-        for run in &runs {
+        for (run, baseline) in runs.iter().zip(&baselines) {
             let mut det = cfg.estimator.detector(dcfg.clone(), np);
             let mut first: Option<f64> = None;
             let mut first_named: Vec<Option<f64>> = vec![None; np];
@@ -330,6 +340,17 @@ pub fn evaluate(
                     std: &w.std,
                     nominal: &nominal,
                     nll: w.nll_hat.zip(w.nll_nominal),
+                };
+                if w.learning {
+                    // No decision while learning: neither alarms nor normal windows.
+                    continue;
+                }
+                let ev = match baseline {
+                    Some(b) => match b.evidence(dcfg.method, &domains, ev, &mut scratch) {
+                        Some(ev) => ev,
+                        None => continue,
+                    },
+                    None => ev,
                 };
                 let st = det.observe(ev);
                 if is_normal(w) {
@@ -399,8 +420,18 @@ pub fn evaluate(
         runs: runs.len(),
         window: cfg.estimator.window,
         settings: format!(
-            "prior {}, hold {}, N {}",
-            cfg.estimator.prior, cfg.estimator.hold, cfg.estimator.window
+            "prior {}, hold {}, N {}{}",
+            cfg.estimator.prior,
+            cfg.estimator.hold,
+            cfg.estimator.window,
+            match &cfg.estimator.baseline {
+                BaselineChoice::Nominal => String::new(),
+                BaselineChoice::Learn => format!(
+                    ", baseline learnt over {} s (normal windows counted after it; {unlearnt} runs never learnt)",
+                    cfg.estimator.baseline_s
+                ),
+                BaselineChoice::File(p) => format!(", baseline {p}"),
+            }
         ),
         fault_time: t_first,
         accuracy,
@@ -505,7 +536,7 @@ impl EvalArgs {
     /// flags); an error here is bad usage or a bad file.
     pub fn plan(&self) -> anyhow::Result<EvalPlan> {
         let (scenario, model) = kfml_io::files::load_scenario(&self.scenario)?;
-        let estimator = crate::cli::scenario_estimator_config(&scenario, &self.estimator)?;
+        let estimator = crate::cli::scenario_estimator_config(&scenario, &model, &self.estimator)?;
         let chosen = estimator.detect.clone();
         let mut methods = vec![chosen.clone()];
         for m in [Method::Lrt, Method::Wald, Method::Threshold] {

@@ -13,7 +13,8 @@
 //!   signal and the publishing of simulated streams, shared by this crate and `sim-publisher`.
 //! - `kfml` (this crate): [`cli`] and [`config`] (flags and the daemon's
 //!   config file), [`service`] (the daemon: intake, input pairing, fit workers, publishing,
-//!   status), [`demo`], [`eval`], [`check`] (`kfml check`: a model file's matrices and
+//!   status), [`calibrate`] (`kfml calibrate`, `kfml baseline`: baselines offline and from a
+//!   daemon), [`demo`], [`eval`], [`check`] (`kfml check`: a model file's matrices and
 //!   discretisation), [`report`] (`kfml report`: SVG figures of a run) and the `kfml` binary.
 //! - `sim-publisher`: the companion publisher, over `kfml-core` and `kfml-io`.
 //!
@@ -23,6 +24,7 @@
 // evaluation), and index loops over matrix dimensions read like the equations they implement.
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
 
+pub mod calibrate;
 pub mod check;
 pub mod cli;
 pub mod config;

@@ -8,7 +8,9 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use kfml::cli::{estimator_config, init_logging, EstimatorSettings, LogFormat, SettingsOrigin};
+use kfml::cli::{
+    estimator_config, init_logging, load_baseline, EstimatorSettings, LogFormat, SettingsOrigin,
+};
 use kfml::config::{ServeArgs, ServeConfig};
 use kfml::demo::DemoArgs;
 use kfml_core::estimator::{Estimator, EstimatorConfig};
@@ -76,6 +78,22 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Learn a healthy baseline offline from a data CSV (the first --baseline-s seconds, else
+    /// the whole file) and write it as JSON, for `--baseline FILE`.
+    Calibrate {
+        /// The model file.
+        #[arg(long)]
+        model: PathBuf,
+        #[command(flatten)]
+        estimator: EstimatorSettings,
+        /// The baseline file to write.
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+        /// The data CSV (t, inputs, outputs as named in the model).
+        data: PathBuf,
+    },
+    /// Ask a running daemon for a stream's baseline, or to relearn it (a Zenoh client).
+    Baseline(kfml::calibrate::BaselineArgs),
     /// Validate a model file; print its dimensions and matrices at the nominal parameters and
     /// its exact discretisation at --dt.
     Check(kfml::check::CheckArgs),
@@ -150,10 +168,37 @@ fn run(cli: Cli) -> Result<(), Failure> {
             faults,
             data,
         } => {
+            let mut cfg = usage(estimator_config(&[(SettingsOrigin::Flags, &estimator)]))?;
+            let model = usage(load_model(&model))?;
+            usage(load_baseline(&mut cfg, &model))?;
+            let data = usage(load_data(&data, &model))?;
+            Ok(fit(&stream, model, cfg, &data, faults.as_deref())?)
+        }
+        Command::Calibrate {
+            model,
+            estimator,
+            out,
+            data,
+        } => {
             let cfg = usage(estimator_config(&[(SettingsOrigin::Flags, &estimator)]))?;
             let model = usage(load_model(&model))?;
             let data = usage(load_data(&data, &model))?;
-            Ok(fit(&stream, model, cfg, &data, faults.as_deref())?)
+            let whole_file = estimator.baseline_s.is_none();
+            let b = usage(kfml::calibrate::calibrate(model, cfg, whole_file, &data))?;
+            kfml_io::files::write_baseline(&out, &b)?;
+            eprintln!(
+                "{}; written to {}",
+                kfml::calibrate::summary(&b),
+                out.display()
+            );
+            Ok(())
+        }
+        Command::Baseline(args) => {
+            let (key, client) = usage(args.key())?;
+            block_on(async move {
+                kfml::calibrate::query(key, client).await?;
+                Ok(())
+            })
         }
         Command::Simulate {
             scenario,

@@ -58,6 +58,28 @@ impl Keys {
         self.stream(stream, "status")
     }
 
+    /// `<prefix>/<stream>/baseline`: the stream's learnt baseline, published when it is
+    /// learnt and answered by a queryable.
+    pub fn baseline(&self, stream: &str) -> String {
+        self.stream(stream, "baseline")
+    }
+
+    /// `<prefix>/<stream>/baseline/relearn`: a get on it makes the stream learn its baseline
+    /// anew.
+    pub fn relearn(&self, stream: &str) -> String {
+        self.stream(stream, "baseline/relearn")
+    }
+
+    /// The stream id of a non-wild key `<prefix>/<stream>/<what>` (`what` may span chunks).
+    pub fn stream_of<'k>(&self, key: &'k str, what: &str) -> Option<&'k str> {
+        let id = key
+            .strip_prefix(self.prefix.as_str())?
+            .strip_prefix('/')?
+            .strip_suffix(what)?
+            .strip_suffix('/')?;
+        validate_chunk(id).ok().map(|_| id)
+    }
+
     /// `<prefix>/status`, the daemon's status queryable.
     pub fn status(&self) -> String {
         format!("{}/status", self.prefix)
@@ -124,6 +146,15 @@ mod tests {
         assert_eq!(k.stream_status("r"), "fleet/a/r/status");
         assert_eq!(k.status(), "fleet/a/status");
         assert_eq!(k.all("estimate"), "fleet/a/*/estimate");
+        assert_eq!(k.baseline("r"), "fleet/a/r/baseline");
+        assert_eq!(k.relearn("r"), "fleet/a/r/baseline/relearn");
+        assert_eq!(
+            k.stream_of("fleet/a/r-1/baseline/relearn", "baseline/relearn"),
+            Some("r-1")
+        );
+        assert_eq!(k.stream_of("fleet/a/r-1/baseline", "baseline"), Some("r-1"));
+        assert_eq!(k.stream_of("fleet/a/x/y/baseline", "baseline"), None);
+        assert_eq!(k.stream_of("other/r/baseline", "baseline"), None);
     }
 
     #[test]

@@ -5,6 +5,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 
+use kfml_core::baseline::Baseline;
 use kfml_core::data::{parse_csv, DataSet};
 use kfml_core::model::Model;
 use kfml_core::sim::Scenario;
@@ -37,4 +38,23 @@ pub fn load_scenario(path: &Path) -> Result<(Scenario, Arc<Model>)> {
 pub fn load_data(path: &Path, model: &Model) -> Result<DataSet> {
     let text = read_text(path)?;
     Ok(parse_csv(&text, model, &path.display().to_string())?)
+}
+
+/// Loads a baseline file and checks it against `model` and the window length `window`.
+pub fn load_baseline(path: &Path, model: &Model, window: usize) -> Result<Arc<Baseline>> {
+    let text = read_text(path)?;
+    let b: Baseline = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a baseline file", path.display()))?;
+    b.check(model, window)
+        .with_context(|| format!("{}", path.display()))?;
+    Ok(Arc::new(b))
+}
+
+/// Writes a baseline file (pretty JSON), through a temporary file renamed over `path`, so a
+/// reader never sees half a file.
+pub fn write_baseline(path: &Path, b: &Baseline) -> Result<()> {
+    let text = serde_json::to_string_pretty(b).context("serialising the baseline")?;
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text + "\n").with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
