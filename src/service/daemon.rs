@@ -15,6 +15,7 @@ use tracing::{error, info, warn};
 
 use crate::config::ServeConfig;
 
+use super::baselines::{serve_baselines, serve_relearn, BaselineStore};
 use super::pool::FitPool;
 use super::receiver::{Kind, RateLimit, Receiver};
 use super::registry::Registry;
@@ -37,6 +38,9 @@ pub struct Daemon {
     pub(super) subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     pub(super) queryable: Queryable,
     pub(super) daemon_queryable: Queryable,
+    /// `<prefix>/*/baseline` and `<prefix>/*/baseline/relearn`.
+    pub(super) baseline_queryables: (Queryable, Queryable),
+    pub(super) baselines: Arc<BaselineStore>,
     /// The CPU wake-up latency request, held until the run ends (`cpu_latency_us`).
     pub(super) wakeup: Option<wakeup::WakeupLatency>,
 }
@@ -66,6 +70,11 @@ impl Daemon {
         sink: Arc<dyn Sink>,
     ) -> Result<Daemon> {
         let prefix = config.prefix.clone();
+        let baselines = Arc::new(BaselineStore::open(
+            config.baseline_dir.as_deref(),
+            &config.model,
+            config.estimator.window,
+        )?);
         let config = Arc::new(config);
         let registry = Arc::new(Registry {
             prefix: prefix.clone(),
@@ -92,6 +101,7 @@ impl Daemon {
             refused_log: RateLimit::default(),
             ready: Vec::new(),
             closed: false,
+            baselines: baselines.clone(),
         }));
         let mut subscribers = Vec::new();
         for (kind, suffix) in [(Kind::Input, "input"), (Kind::Measurement, "measurement")] {
@@ -118,6 +128,21 @@ impl Daemon {
         }
         let daemon_queryable = queryables.pop().expect("two queryables");
         let queryable = queryables.pop().expect("two queryables");
+        let keys = Keys::new(prefix.as_str());
+        let declare = |key: String| {
+            let session = session.clone();
+            async move {
+                session
+                    .declare_queryable(key.clone())
+                    .await
+                    .map_err(anyhow::Error::from_boxed)
+                    .with_context(|| format!("cannot declare the queryable {key}"))
+            }
+        };
+        let baseline_queryables = (
+            declare(keys.all("baseline")).await?,
+            declare(keys.all("baseline/relearn")).await?,
+        );
         let wakeup = config.cpu_latency_us.and_then(|us| {
             match wakeup::hold(std::path::Path::new(wakeup::CPU_DMA_LATENCY), us) {
                 Ok(held) => {
@@ -146,6 +171,8 @@ impl Daemon {
             subscribers,
             queryable,
             daemon_queryable,
+            baseline_queryables,
+            baselines,
             wakeup,
         })
     }
@@ -166,8 +193,21 @@ impl Daemon {
             subscribers,
             queryable,
             daemon_queryable,
+            baseline_queryables,
+            baselines,
             wakeup: _wakeup,
         } = self;
+        let baseline_task = tokio::spawn(serve_baselines(
+            baseline_queryables.0,
+            baselines.clone(),
+            config.prefix.clone(),
+        ));
+        let relearn_task = tokio::spawn(serve_relearn(
+            baseline_queryables.1,
+            receiver.clone(),
+            baselines,
+            config.prefix.clone(),
+        ));
         let status_task = tokio::spawn(serve_status(queryable, registry.clone()));
         let info = DaemonInfo {
             model: config.model.name.clone(),
@@ -206,6 +246,8 @@ impl Daemon {
         }
         status_task.abort();
         daemon_status_task.abort();
+        baseline_task.abort();
+        relearn_task.abort();
         let report = lock(&receiver).report();
         pool.close();
         if report.dropped > 0 {

@@ -15,7 +15,11 @@
 //!    published in `seq` order through a [`sink::Sink`] (Zenoh: `<prefix>/<stream>/estimate`,
 //!    `…/fault` on every change of the decision);
 //! 4. a queryable on `<prefix>/*/status` answers with [`stream::StreamStatus`] as JSON, one on
-//!    `<prefix>/status` with [`stream::DaemonStatus`] (daemon-wide counts and totals).
+//!    `<prefix>/status` with [`stream::DaemonStatus`] (daemon-wide counts and totals);
+//! 5. with `--baseline learn`, each stream learns its baseline from its first `baseline_s`
+//!    seconds; once learnt it is published on `<prefix>/<stream>/baseline`, answered by a
+//!    queryable there, written to `baseline_dir` and reloaded from it at start; a get on
+//!    `<prefix>/<stream>/baseline/relearn` makes the stream learn anew ([`baselines`]).
 //!
 //! Limits: at most `max_streams` streams have state (samples of further stream ids are refused
 //! and counted, distinct refused ids remembered as 64-bit hashes, at most
@@ -38,6 +42,7 @@
 //! stream's queue, estimator, counters), [`sink`] (publishing to Zenoh), [`intake`] and
 //! [`pairing`] (sample parsing and input pairing), [`wakeup`] (the PM QoS request).
 
+pub mod baselines;
 pub mod daemon;
 pub mod intake;
 pub mod pairing;

@@ -15,9 +15,12 @@ use tracing::{debug, info, warn};
 use zenoh::sample::Sample;
 
 use crate::config::{validate_chunk, OnTimeReset, ServeConfig};
+use kfml_core::baseline::BaselineChoice;
 use kfml_core::estimator::Estimator;
+use kfml_core::wire::BaselineStatus;
 use kfml_core::wire::{InputSample, MeasurementSample};
 
+use super::baselines::BaselineStore;
 use super::intake::{parse_input, parse_measurement, Reason, Rejection};
 use super::pairing::{Pairing, Ready};
 use super::pool::FitPool;
@@ -90,6 +93,8 @@ pub(super) struct Receiver {
     pub(super) ready: Vec<Ready>,
     /// Set at shutdown: samples are ignored.
     pub(super) closed: bool,
+    /// The streams' baselines.
+    pub(super) baselines: Arc<BaselineStore>,
 }
 
 /// A parsed sample.
@@ -252,8 +257,43 @@ impl Receiver {
         Ok(())
     }
 
+    /// A fresh estimator for stream `id`: with the stream's own baseline when it has one
+    /// (learnt earlier, or reloaded from `baseline_dir`), unless the decision is against nominal.
     pub(super) fn new_estimator(&self, id: &str) -> Estimator {
-        Estimator::new(id, self.config.model.clone(), self.config.estimator.clone())
+        let cfg = &self.config.estimator;
+        let mut est = Estimator::new(id, self.config.model.clone(), cfg.clone());
+        if cfg.baseline != BaselineChoice::Nominal {
+            let own = self
+                .baselines
+                .get(id)
+                .or_else(|| self.baselines.reload(id, &self.config.model, cfg.window));
+            if let Some(b) = own {
+                est.use_baseline(b, BaselineStatus::Learnt);
+            }
+        }
+        est
+    }
+
+    /// The ids of the streams with state.
+    pub(super) fn stream_ids(&self) -> impl Iterator<Item = String> + '_ {
+        self.streams.keys().cloned()
+    }
+
+    /// Makes stream `id` learn its baseline anew from its next measurement (after the work
+    /// already queued); whether the stream exists.
+    pub(super) fn relearn(&mut self, id: &str) -> bool {
+        let Some(s) = self.streams.get(id) else {
+            return false;
+        };
+        let mut w = lock(&s.shared.work);
+        if w.busy || !w.jobs.is_empty() {
+            w.jobs.push_back(Job::Relearn);
+        } else {
+            // No worker owns the stream (only the receiver starts one, and we hold it).
+            drop(w);
+            s.shared.relearn(&mut lock(&s.shared.engine));
+        }
+        true
     }
 
     pub(super) fn new_pairing(&self) -> Pairing {
@@ -292,6 +332,7 @@ impl Receiver {
             id,
             self.new_estimator(id),
             self.config.catch_up,
+            self.baselines.clone(),
         ));
         let pairing = self.new_pairing();
         self.registry
@@ -404,6 +445,7 @@ impl Receiver {
         for id in &stale {
             if let Some(s) = self.streams.remove(id) {
                 retired.add(&s.shared.counts());
+                self.baselines.evict(id);
                 debug!(stream = %id, "stream evicted (idle)");
             }
             registry.remove(id);

@@ -12,6 +12,7 @@ use zenoh::key_expr::KeyExpr;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
+use kfml_core::baseline::Baseline;
 use kfml_core::sink::OutputSink;
 use kfml_core::wire::{Estimate, FaultEvent};
 
@@ -27,7 +28,8 @@ pub trait StreamSink: OutputSink<Error = anyhow::Error> + Send {}
 
 impl<T: OutputSink<Error = anyhow::Error> + Send> StreamSink for T {}
 
-/// Publishes on `<prefix>/<stream>/estimate` and `<prefix>/<stream>/fault`, JSON,
+/// Publishes on `<prefix>/<stream>/estimate`, `<prefix>/<stream>/fault` and, when a baseline
+/// is learnt, `<prefix>/<stream>/baseline`; JSON,
 /// `CongestionControl::Block`.
 ///
 /// Through `Session::put`, not declared publishers: a declared publisher declares its key
@@ -64,6 +66,7 @@ impl Sink for ZenohSink {
             session: self.session.clone(),
             estimate: self.key(stream, "estimate")?,
             fault: self.key(stream, "fault")?,
+            baseline: self.key(stream, "baseline")?,
             estimate_len: 0,
         }))
     }
@@ -73,6 +76,7 @@ struct ZenohStreamSink {
     session: zenoh::Session,
     estimate: KeyExpr<'static>,
     fault: KeyExpr<'static>,
+    baseline: KeyExpr<'static>,
     /// Length of the last estimate's JSON: the next one is written into a buffer of about that
     /// size at once (≈ 3.5 kB with the smoothed window; grown by doubling it was copied 6 times).
     estimate_len: usize,
@@ -105,6 +109,11 @@ impl OutputSink for ZenohStreamSink {
         let json = serde_json::to_vec(event)?;
         self.put(&self.fault, json)
     }
+
+    fn baseline(&mut self, baseline: &Baseline) -> Result<()> {
+        let json = serde_json::to_vec(baseline)?;
+        self.put(&self.baseline, json)
+    }
 }
 
 /// What a [`MemorySink`] recorded, in publication order.
@@ -114,6 +123,8 @@ pub struct Recorded {
     pub estimates: Vec<Estimate>,
     /// Every fault event.
     pub faults: Vec<FaultEvent>,
+    /// Every learnt baseline.
+    pub baselines: Vec<Baseline>,
 }
 
 /// A sink that records everything in memory (tests, embedding).
@@ -141,6 +152,12 @@ impl OutputSink for MemorySink {
     fn fault(&mut self, event: &FaultEvent) -> Result<()> {
         let mut r = self.recorded.lock().unwrap_or_else(|p| p.into_inner());
         r.faults.push(event.clone());
+        Ok(())
+    }
+
+    fn baseline(&mut self, baseline: &Baseline) -> Result<()> {
+        let mut r = self.recorded.lock().unwrap_or_else(|p| p.into_inner());
+        r.baselines.push(baseline.clone());
         Ok(())
     }
 }

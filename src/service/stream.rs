@@ -12,8 +12,10 @@ use tracing::{error, warn};
 use kfml_core::estimator::{Estimator, SampleError};
 use kfml_core::model::Model;
 use kfml_core::monitor::Monitor;
+use kfml_core::wire::BaselineStatus;
 use kfml_core::wire::Estimate;
 
+use super::baselines::BaselineStore;
 use super::intake::Reason;
 use super::pairing::Ready;
 use super::sink::{Sink, StreamSink};
@@ -184,6 +186,8 @@ pub(crate) enum Job {
     Sample(Ready, Instant),
     /// Start over with this fresh estimator (the stream's clock went back); `seq` continues.
     Reset(Box<Estimator>),
+    /// Learn the baseline anew from the next measurement on.
+    Relearn,
 }
 
 /// The queue between the receiver and the workers.
@@ -212,11 +216,18 @@ pub(crate) struct StreamShared {
     pub work: Mutex<WorkQueue>,
     pub engine: Mutex<Engine>,
     pub stats: Mutex<Stats>,
+    /// Where a learnt baseline is kept (and written).
+    pub baselines: Arc<BaselineStore>,
 }
 
 impl StreamShared {
     /// A new stream with a fresh estimator.
-    pub fn new(name: &str, estimator: Estimator, catch_up: Duration) -> StreamShared {
+    pub fn new(
+        name: &str,
+        estimator: Estimator,
+        catch_up: Duration,
+        baselines: Arc<BaselineStore>,
+    ) -> StreamShared {
         StreamShared {
             name: name.to_string(),
             catch_up,
@@ -229,6 +240,16 @@ impl StreamShared {
                 last_publish_error: None,
             }),
             stats: Mutex::new(Stats::default()),
+            baselines,
+        }
+    }
+
+    /// Makes the estimator learn its baseline anew (the receiver's relearn, or a queued job).
+    pub fn relearn(&self, engine: &mut Engine) {
+        let est = engine.monitor.estimator_mut();
+        if est.baseline_status() != BaselineStatus::Nominal {
+            est.relearn();
+            self.baselines.remove(&self.name);
         }
     }
 
@@ -296,14 +317,18 @@ impl StreamShared {
                     engine.monitor.restart(*fresh);
                     continue;
                 }
+                Job::Relearn => {
+                    self.relearn(engine);
+                    continue;
+                }
             };
             done += 1;
             let fit = Some(i) == newest || queued.elapsed() < self.catch_up;
             let failed_before = engine.monitor.estimator().failed_fits();
             let resets_before = engine.monitor.estimator().window_resets();
             let result = engine.monitor.step(job.t, &job.u, &job.y, fit, job.held);
-            let (estimate, fault_event) = match result {
-                Ok(out) => (out.estimate, out.fault),
+            let (estimate, fault_event, learnt) = match result {
+                Ok(out) => (out.estimate, out.fault, out.baseline),
                 Err(e) => {
                     // The receiver checks with the estimator's own rules, so this is a bug.
                     error!(stream = %self.name, t = job.t, "estimator refused a checked sample: {e}");
@@ -327,6 +352,18 @@ impl StreamShared {
                 }
             } else {
                 errors += 1 + fault_event.is_some() as u64;
+            }
+            if let Some(b) = learnt {
+                let mut b = (*b).clone();
+                b.stream = Some(self.name.clone());
+                if let Some(out) = engine.sink.as_mut() {
+                    if let Err(e) = out.baseline(&b) {
+                        errors += 1;
+                        log_publish_error(&self.name, &mut engine.last_publish_error, &e);
+                    }
+                }
+                tracing::info!(stream = %self.name, t = estimate.t, "baseline learnt");
+                self.baselines.insert(&self.name, Arc::new(b));
             }
             let mut s = lock(&self.stats);
             s.estimates += 1;

@@ -13,6 +13,7 @@ mod numerical_faults;
 mod python_client;
 mod serve_auth;
 mod serve_bad_samples;
+mod serve_baseline;
 mod serve_floods;
 mod serve_numerical_faults;
 mod serve_restarts;

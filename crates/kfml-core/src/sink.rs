@@ -5,6 +5,7 @@
 
 use std::io::{self, Write};
 
+use crate::baseline::Baseline;
 use crate::monitor::Output;
 use crate::wire::{Estimate, FaultEvent};
 
@@ -20,11 +21,21 @@ pub trait OutputSink {
     /// Takes one change of the fault decision.
     fn fault(&mut self, event: &FaultEvent) -> Result<(), Self::Error>;
 
-    /// Takes what one measurement gave: its estimate, then its fault event if there is one.
+    /// Takes a stream's baseline when it is learnt (nothing by default).
+    fn baseline(&mut self, baseline: &Baseline) -> Result<(), Self::Error> {
+        let _ = baseline;
+        Ok(())
+    }
+
+    /// Takes what one measurement gave: its estimate, then its fault event and its learnt
+    /// baseline if there are.
     fn output(&mut self, output: &Output) -> Result<(), Self::Error> {
         self.estimate(&output.estimate)?;
-        match &output.fault {
-            Some(event) => self.fault(event),
+        if let Some(event) = &output.fault {
+            self.fault(event)?;
+        }
+        match &output.baseline {
+            Some(b) => self.baseline(b),
             None => Ok(()),
         }
     }
