@@ -357,7 +357,7 @@ pub struct EvidenceScratch {
 /// p in the unconstrained coordinate of `d`, with the variance of the standard error `s`
 /// carried there; `None` outside the domain or for a non-finite or non-positive error.
 fn z_and_var(d: &Domain, p: f64, s: f64) -> Option<(f64, f64)> {
-    if !d.contains(p) || !(s.is_finite() && s > 0.0) {
+    if !(d.contains(p) && s.is_finite() && s > 0.0) {
         return None;
     }
     let z = d.to_unconstrained(p);
