@@ -73,6 +73,14 @@ fn bad_estimator_settings_are_usage_errors_in_every_command() {
     fit(&["--window", "1"], "--window: 1 is too short");
     fit(&["--max-gap", "nan"], "--max-gap: NaN must be a number ≥ 0");
     fit(&["--inflate", "0.5"], "--inflate");
+    fit(
+        &["--baseline-s", "0"],
+        "--baseline-s: 0 must be a positive number",
+    );
+    fit(
+        &["--baseline", "no-such-baseline.json"],
+        "no-such-baseline.json",
+    );
     let eval = |flags: &[&str], what: &str| {
         let mut v = vec!["eval", "--scenario", scenario, "--seeds", "1"];
         v.extend_from_slice(flags);
@@ -88,6 +96,7 @@ fn bad_estimator_settings_are_usage_errors_in_every_command() {
     serve(&["--persistence", "0"], "--persistence");
     serve(&["--alpha=-1"], "--alpha");
     serve(&["--window", "1"], "--window");
+    serve(&["--baseline-s=-1"], "--baseline-s");
 
     // In a file: the file and the key; a bad flag over the file's value is named as the flag.
     let dir = std::env::temp_dir().join(format!("kfml-cli-settings-{}", std::process::id()));
@@ -138,6 +147,82 @@ fn bad_estimator_settings_are_usage_errors_in_every_command() {
         json.to_str().unwrap(),
     ]);
     assert_eq!(code, Some(0), "{stderr}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `kfml calibrate` learns a baseline from a data file with the estimator of `kfml fit`;
+/// `kfml fit --baseline FILE` tests against it from the first window; a baseline learnt with
+/// another window is refused as bad usage, naming the file.
+#[test]
+fn calibrate_writes_a_baseline_that_fit_uses() {
+    let dir = std::env::temp_dir().join(format!("kfml-calibrate-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let model = repo("config/models/robot-joint.json");
+    let data = repo("tests/data/case_b_seed1.data.csv");
+    let (model, data) = (model.to_str().unwrap(), data.to_str().unwrap());
+    let out = dir.join("b.json");
+    let out_s = out.to_str().unwrap();
+    let (code, _, stderr) = run(&[
+        "calibrate",
+        "--model",
+        model,
+        "--window",
+        "10",
+        "--hold",
+        "zoh",
+        "--baseline-s",
+        "8",
+        "--out",
+        out_s,
+        data,
+    ]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(stderr.contains("71 windows (8.0 effective)"), "{stderr}");
+    let b: kfml_core::baseline::Baseline =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!((b.windows, b.settings.window), (71, Some(10)));
+    assert!(b.learning.t_end < 8.0);
+    let (code, stdout, stderr) = run(&[
+        "fit",
+        "--model",
+        model,
+        "--window",
+        "10",
+        "--hold",
+        "zoh",
+        "--baseline",
+        out_s,
+        data,
+    ]);
+    assert_eq!(code, Some(0), "{stderr}");
+    let ests: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(ests.iter().all(|e| e["baseline"] == "file"));
+    // Case b held by zoh alarms on many normal windows against nominal, on none against the
+    // baseline learnt from its first 8 s; the fault at 10 s is raised within 1 s.
+    let active = |e: &serde_json::Value| e["fault"]["active"] == true;
+    let normal = |e: &&serde_json::Value| e["t"].as_f64().unwrap() < 10.0 - 1e-9;
+    assert!(!ests.iter().filter(normal).any(active));
+    let first = ests
+        .iter()
+        .find(|e| active(e))
+        .expect("the fault is raised");
+    assert!(first["t"].as_f64().unwrap() <= 11.0, "{first}");
+    assert_usage_error(
+        &[
+            "fit",
+            "--model",
+            model,
+            "--window",
+            "30",
+            "--baseline",
+            out_s,
+            data,
+        ],
+        "learnt with window 10, the estimator has 30",
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

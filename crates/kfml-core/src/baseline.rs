@@ -150,8 +150,8 @@ pub struct LearningPeriod {
 
 /// A stream's learnt healthy baseline (the file of `kfml calibrate`, `--baseline FILE`, the
 /// payload of `<prefix>/<stream>/baseline`).
+/// Unknown fields are ignored when reading one, so that fields can be added to the format.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct Baseline {
     /// The model's name.
     pub model: String,
