@@ -159,8 +159,9 @@ impl Daemon {
             prefix = %prefix,
             model = %config.model.name,
             window = config.estimator.window,
+            baseline = %config.estimator.baseline,
             workers = config.workers,
-            "serving {prefix}/*/input, {prefix}/*/measurement, {status_key}, {daemon_key}"
+            "serving {prefix}/*/input, {prefix}/*/measurement, {status_key}, {daemon_key}, {prefix}/*/baseline, {prefix}/*/baseline/relearn"
         );
         Ok(Daemon {
             config,
