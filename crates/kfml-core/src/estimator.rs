@@ -398,7 +398,9 @@ impl Estimator {
         }
     }
 
-    /// The learner, while learning (to feed it further named statistics of a window).
+    /// The learner, while learning: a window's model-adequacy statistics go in with
+    /// [`Learner::statistic`] (`"nis"`, …), so that the baseline carries their healthy level and
+    /// [`Baseline::adequacy_threshold`] tests them once it is learnt.
     pub fn learner_mut(&mut self) -> Option<&mut Learner> {
         match &mut self.baseline {
             BaselineState::Learning(l) => Some(l),
