@@ -20,14 +20,16 @@ use std::sync::{Arc, Mutex};
 use serde::Serialize;
 
 use kfml_core::adequacy::Adequacy;
+use kfml_core::baseline::{Baseline, BaselineChoice, EvidenceScratch};
 use kfml_core::detect::{DetectConfig, FaultKind, Method, WindowEvidence};
 use kfml_core::estimator::{Estimator, EstimatorConfig};
 use kfml_core::model::Model;
 use kfml_core::sim::{simulate, Scenario, SimError};
+use kfml_core::wire::BaselineStatus;
 
-/// The windows of one run, its number of failed fits and the wall times of its change-point
-/// searches (µs).
-type RunResult = (Vec<WindowRecord>, u64, Vec<f64>);
+/// The windows of one run, its number of failed fits, the wall times of its change-point
+/// searches (µs) and the baseline it tested against.
+type RunResult = (Vec<WindowRecord>, u64, Vec<f64>, Option<Arc<Baseline>>);
 
 /// One window of one run.
 #[derive(Debug, Clone)]
@@ -41,13 +43,16 @@ struct WindowRecord {
     /// √diag(I⁻¹) at the true parameters.
     crlb_sd: Vec<Option<f64>>,
     p_true: Vec<f64>,
-    /// The model's adequacy at p̂ (None where the fit failed).
+    /// The model's adequacy at p̂ (None where the fit failed), as the estimator judged it (against
+    /// the learnt healthy levels once a baseline is learnt).
     adequacy: Option<Adequacy>,
     /// The estimator's own decision: the parameters it names and the onset.
     named: Vec<bool>,
     onset: Option<f64>,
     /// The estimator's own fault kind.
     kind: Option<FaultKind>,
+    /// Whether the stream was learning its baseline (no decision).
+    learning: bool,
 }
 
 /// Accuracy of one parameter in one regime.
@@ -237,9 +242,15 @@ fn run_one(
             named: est.fault().deviating.clone(),
             onset: e.fault.onset,
             kind: e.fault.kind,
+            learning: e.baseline == BaselineStatus::Learning,
         });
     }
-    Ok((out, est.failed_fits(), search_micros))
+    Ok((
+        out,
+        est.failed_fits(),
+        search_micros,
+        est.baseline().cloned(),
+    ))
 }
 
 fn percentile(v: &mut [f64], q: f64) -> Option<f64> {
@@ -355,7 +366,12 @@ pub fn evaluate(
     let failed_fits = runs.iter().map(|r| r.1).sum();
     let searches: Vec<usize> = runs.iter().map(|r| r.2.len()).collect();
     let mut search_micros: Vec<f64> = runs.iter().flat_map(|r| r.2.iter().copied()).collect();
+    let baselines: Vec<Option<Arc<Baseline>>> = runs.iter().map(|r| r.3.clone()).collect();
+    let unlearnt = baselines.iter().filter(|b| b.is_none()).count();
     let runs: Vec<Vec<WindowRecord>> = runs.into_iter().map(|r| r.0).collect();
+    let domains: Vec<kfml_core::model::Domain> =
+        model.parameters.iter().map(|p| p.domain).collect();
+    let mut scratch = EvidenceScratch::default();
 
     let names = model.parameter_names();
     let np = names.len();
@@ -488,7 +504,7 @@ pub fn evaluate(
         let mut named: Vec<Vec<f64>> = vec![vec![]; np];
         let (mut misnamed, mut n_faulty) = (vec![0usize; np], 0usize);
         let (mut mismatch_normal, mut mismatch_faulty) = (0usize, 0usize);
-        for run in &runs {
+        for (run, baseline) in runs.iter().zip(&baselines) {
             let mut det = cfg.estimator.detector(dcfg.clone(), np);
             let mut first: Option<f64> = None;
             let mut first_named: Vec<Option<f64>> = vec![None; np];
@@ -500,6 +516,17 @@ pub fn evaluate(
                     nominal: &nominal,
                     nll: w.nll_hat.zip(w.nll_nominal),
                     adequacy: w.adequacy.as_ref(),
+                };
+                if w.learning {
+                    // No decision while learning: neither alarms nor normal windows.
+                    continue;
+                }
+                let ev = match baseline {
+                    Some(b) => match b.evidence(dcfg.method, &domains, ev, &mut scratch) {
+                        Some(ev) => ev,
+                        None => continue,
+                    },
+                    None => ev,
                 };
                 let mut st = det.observe(ev);
                 if own {
@@ -592,11 +619,19 @@ pub fn evaluate(
         runs: runs.len(),
         window: cfg.estimator.window,
         settings: format!(
-            "prior {}, hold {}, N {}, alpha_model {}",
+            "prior {}, hold {}, N {}, alpha_model {}{}",
             cfg.estimator.prior,
             cfg.estimator.hold,
             cfg.estimator.window,
-            cfg.estimator.detect.alpha_model
+            cfg.estimator.detect.alpha_model,
+            match &cfg.estimator.baseline {
+                BaselineChoice::Nominal => String::new(),
+                BaselineChoice::Learn => format!(
+                    ", baseline learnt over {} s (normal windows counted after it; {unlearnt} runs never learnt)",
+                    cfg.estimator.baseline_s
+                ),
+                BaselineChoice::File(p) => format!(", baseline {p}"),
+            }
         ),
         fault_time: t_first,
         accuracy,
@@ -757,7 +792,7 @@ impl EvalArgs {
     pub fn plan(&self) -> anyhow::Result<EvalPlan> {
         let (scenario, model) = kfml_io::files::load_scenario(&self.scenario)?;
         let truth = kfml_io::files::load_truth_model(&self.scenario, &scenario, &model)?;
-        let estimator = crate::cli::scenario_estimator_config(&scenario, &self.estimator)?;
+        let estimator = crate::cli::scenario_estimator_config(&scenario, &model, &self.estimator)?;
         let chosen = estimator.detect.clone();
         let mut methods = vec![chosen.clone()];
         for m in [Method::Lrt, Method::Wald, Method::Threshold] {

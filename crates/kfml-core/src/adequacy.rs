@@ -82,6 +82,26 @@ impl Adequacy {
     }
 }
 
+impl Adequacy {
+    /// Calls `f` with each test's name (`nis`, `ljung_box.<output index>`) and result: the
+    /// names under which a learnt baseline keeps their healthy levels.
+    pub fn each(&self, mut f: impl FnMut(&str, &TestResult)) {
+        f("nis", &self.nis);
+        for (j, w) in self.whiteness.iter().enumerate() {
+            f(&format!("ljung_box.{j}"), w);
+        }
+    }
+
+    /// [`Adequacy::each`] with mutable results; `adequate` is recomputed afterwards.
+    pub fn each_mut(&mut self, mut f: impl FnMut(&str, &mut TestResult)) {
+        f("nis", &mut self.nis);
+        for (j, w) in self.whiteness.iter_mut().enumerate() {
+            f(&format!("ljung_box.{j}"), w);
+        }
+        self.adequate = !self.nis.rejects && self.whiteness.iter().all(|w| !w.rejects);
+    }
+}
+
 /// The Ljung–Box lags for a series of n values: [`LAGS`], below n (0 when n < 2: no lag to
 /// test).
 pub fn ljung_box_lags(n: usize) -> usize {

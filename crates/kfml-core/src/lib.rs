@@ -33,6 +33,8 @@
 //! - [`detect`]: the fault decision (the paper's threshold rule, Wald, likelihood ratio);
 //! - [`isolate`]: which parameters changed and when — the change-point search of the `lrt`
 //!   decision;
+//! - [`baseline`]: a stream's learnt healthy baseline — the reference parameters and spread the
+//!   decision tests against instead of the model file's nominal values;
 //! - [`estimator`]: one stream — window, running filter, window prior, warm start → [`wire::Estimate`];
 //! - [`monitor`]: the stream's outputs as values — estimates with their `seq` and fault events;
 //! - [`sink`]: where outputs go — the [`sink::OutputSink`] trait and the JSON-lines writer;
@@ -69,6 +71,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
 
 pub mod adequacy;
+pub mod baseline;
 pub mod data;
 pub mod detect;
 pub mod discretize;
