@@ -47,7 +47,7 @@ use std::str::FromStr;
 
 use indexmap::IndexMap;
 use serde::{Deserialize, Serialize};
-use statrs::distribution::{ChiSquared, ContinuousCDF, Normal, StudentsT};
+use statrs::distribution::{ChiSquared, ContinuousCDF, FisherSnedecor, Normal, StudentsT};
 
 use crate::detect::WindowEvidence;
 use crate::model::{Domain, Model};
@@ -323,57 +323,56 @@ impl Baseline {
         })
     }
 
-    /// The threshold of a named adequacy statistic at false-alarm rate `alpha`, given that on
-    /// data the model explains it is χ² with `dof` degrees of freedom: its learnt healthy level
-    /// as a scaled χ² a·χ²_ν with the learnt mean and variance (a = sd²/(2·mean),
-    /// ν = 2·mean²/sd²), never below the model's own χ²_dof(1 − α). `None` when the statistic
-    /// was not learnt.
+    /// The threshold of a named adequacy statistic at false-alarm rate `alpha` (upper tail),
+    /// given that on data the model explains it is χ² with `dof` degrees of freedom: the learnt
+    /// level's predictive quantile m̄·F⁻¹_{dof, n_eff·dof}(1 − α) (see [`Baseline::judge`]),
+    /// never below the model's own χ²_dof(1 − α). `None` when the statistic was not learnt.
     pub fn adequacy_threshold(&self, name: &str, dof: f64, alpha: f64) -> Option<f64> {
         let level = self.adequacy.get(name)?;
-        let q = |d: f64| {
-            ChiSquared::new(d)
-                .map(|c| c.inverse_cdf(1.0 - alpha))
-                .unwrap_or(f64::INFINITY)
-        };
-        let own = q(dof);
-        let (m, s) = (level.mean, level.sd);
-        let learnt = if m > 0.0 && s > 0.0 {
-            let a = s * s / (2.0 * m);
-            a * q(2.0 * m * m / (s * s))
-        } else {
-            0.0
-        };
+        let own = ChiSquared::new(dof)
+            .map(|c| c.inverse_cdf(1.0 - alpha))
+            .unwrap_or(f64::INFINITY);
+        let learnt = self
+            .predictive(level, dof)
+            .map_or(0.0, |(m, f)| m * f.inverse_cdf(1.0 - alpha));
         Some(own.max(learnt))
     }
-}
 
-impl Baseline {
+    /// The learnt mean m̄ of a statistic and the predictive distribution of a fresh window's
+    /// value over it, Q / m̄ ~ F(dof, n_eff·dof); `None` without a positive level.
+    fn predictive(&self, level: &StatisticLevel, dof: f64) -> Option<(f64, FisherSnedecor)> {
+        let n_eff = self.effective_windows.max(1.0);
+        let f = FisherSnedecor::new(dof, n_eff * dof).ok()?;
+        (level.mean > 0.0 && level.mean.is_finite()).then_some((level.mean, f))
+    }
+
     /// Judges a window's adequacy tests against the learnt healthy levels: a mismatch already
-    /// present while learning is this machine's normal. Each learnt statistic is taken as a
-    /// scaled χ², a·χ²_ν with the learnt mean and spread (a = sd²/(2·mean), ν = 2·mean²/sd²);
-    /// a test then rejects only where both the model's own χ² and the learnt level reject at the
-    /// test's level (its p-value becomes the larger of the two), so a baseline never makes a
-    /// test stricter than the model's own. The NIS test stays two-sided, whiteness upper-tailed.
+    /// present while learning is this machine's normal.
+    ///
+    /// A statistic with `dof` degrees of freedom (χ²_dof where the model explains the data) is
+    /// taken as a·χ²_dof on this machine, the scale a ≥ 0 being what the model does not explain;
+    /// its learnt mean m̄ over n_eff effective windows estimates a·dof with n_eff·dof degrees of
+    /// freedom, so a fresh window's Q / m̄ is F(dof, n_eff·dof) — a predictive test whose
+    /// uncertainty about a shrinks with the learning period, like the parameters' t test. A test
+    /// then rejects only where both the model's own χ² and the learnt level reject at the test's
+    /// level (its p-value becomes the larger of the two), so a baseline never makes a test
+    /// stricter than the model's own. The NIS test stays two-sided, whiteness upper-tailed.
     /// Statistics the baseline did not learn are left as they are.
     pub fn judge(&self, a: &mut crate::adequacy::Adequacy) {
         let alpha = a.alpha;
         a.each_mut(|name, test| {
-            let Some(level) = self.adequacy.get(name) else {
+            let Some((m, f)) = self
+                .adequacy
+                .get(name)
+                .and_then(|level| self.predictive(level, test.dof as f64))
+            else {
                 return;
             };
-            let (m, s) = (level.mean, level.sd);
-            if !(m > 0.0 && s > 0.0) {
-                return;
-            }
-            let scale = s * s / (2.0 * m);
-            let Ok(chi) = ChiSquared::new(2.0 * m * m / (s * s)) else {
-                return;
-            };
-            let x = test.statistic / scale;
+            let x = test.statistic / m;
             let learnt = if name == "nis" {
-                (2.0 * chi.cdf(x).min(chi.sf(x))).min(1.0)
+                (2.0 * f.cdf(x).min(f.sf(x))).min(1.0)
             } else {
-                chi.sf(x)
+                f.sf(x)
             };
             test.p_value = test.p_value.max(learnt);
             test.rejects = test.p_value < alpha;
@@ -817,24 +816,84 @@ mod tests {
     fn adequacy_levels_set_their_thresholds() {
         let mut l = learner_with(0.01, 0.0, 1, 100, 5);
         // A NIS-like statistic with 20 dof whose healthy level is twice the model's (mismatch
-        // present while learning): mean 40, sd 2·√40 (2·χ²₂₀).
+        // present while learning): mean 40.
         let g = gaussians(77, 100);
         for x in &g {
             l.statistic("nis", 40.0 + 2.0 * 40f64.sqrt() * x);
         }
         let b = l.finish(EstimatorSettings::default()).unwrap();
+        let m = b.adequacy["nis"].mean;
         let own = ChiSquared::new(20.0).unwrap().inverse_cdf(1.0 - 1e-3);
         let th = b.adequacy_threshold("nis", 20.0, 1e-3).unwrap();
-        // 2·χ²₂₀(0.999) = 90.6; the learnt level's threshold is near it, far above the model's 45.3.
-        assert!((th / (2.0 * own) - 1.0).abs() < 0.25, "{th} vs {own}");
+        // m̄ · F⁻¹_{20, 100·20}(0.999), near 2·χ²₂₀(0.999) = 90.6 with 100 effective windows.
+        let f = FisherSnedecor::new(20.0, 2000.0).unwrap();
+        assert!(
+            (th - m * f.inverse_cdf(1.0 - 1e-3)).abs() < 1e-9 * th,
+            "{th}"
+        );
+        assert!((th / (2.0 * own) - 1.0).abs() < 0.1, "{th} vs {own}");
         assert!(b.adequacy_threshold("other", 20.0, 1e-3).is_none());
-        // A level at the model's own: the model's threshold.
+        // A level below the model's own: the model's threshold.
         let mut l = learner_with(0.01, 0.0, 1, 100, 5);
         for x in &g {
-            l.statistic("nis", 20.0 + 0.5 * x);
+            l.statistic("nis", 15.0 + 0.5 * x);
         }
         let b = l.finish(EstimatorSettings::default()).unwrap();
         assert_eq!(b.adequacy_threshold("nis", 20.0, 1e-3), Some(own));
+    }
+
+    /// χ²_dof draws scaled by `scale`, from `gaussians`.
+    fn chi2_draws(seed: u64, n: usize, dof: usize, scale: f64) -> Vec<f64> {
+        let g = gaussians(seed, n * dof);
+        g.chunks(dof)
+            .map(|c| scale * c.iter().map(|v| v * v).sum::<f64>())
+            .collect()
+    }
+
+    #[test]
+    fn judged_adequacy_holds_its_level_on_data_like_the_learning_periods() {
+        // A whiteness statistic (2 lags) three times the model's level on this machine, learnt
+        // from 8 independent windows (case b's 8 s at N = 10); fresh windows judged against each
+        // learnt baseline reject at about α, the model's own test on nearly all of them.
+        let alpha = 0.01;
+        let (periods, fresh) = (400, 500);
+        let (mut rejected, mut own_rejected) = (0usize, 0usize);
+        for p in 0..periods as u64 {
+            let mut l = learner_with(0.01, 0.0, 1, 8, 100 + p);
+            for q in chi2_draws(5000 + p, 8, 2, 3.0) {
+                l.statistic("ljung_box.0", q);
+            }
+            let b = l.finish(EstimatorSettings::default()).unwrap();
+            assert!((b.effective_windows - 8.0).abs() < 1e-9);
+            for q in chi2_draws(90_000 + p, fresh, 2, 3.0) {
+                let test = crate::adequacy::TestResult {
+                    statistic: q,
+                    dof: 2,
+                    p_value: crate::adequacy::chi2_sf(q, 2),
+                    rejects: crate::adequacy::chi2_sf(q, 2) < alpha,
+                };
+                own_rejected += test.rejects as usize;
+                let mut a = crate::adequacy::Adequacy {
+                    alpha,
+                    nis: crate::adequacy::TestResult {
+                        statistic: 20.0,
+                        dof: 20,
+                        p_value: 1.0,
+                        rejects: false,
+                    },
+                    whiteness: vec![test],
+                    adequate: !test.rejects,
+                };
+                b.judge(&mut a);
+                rejected += !a.adequate as usize;
+            }
+        }
+        let n = (periods * fresh) as f64;
+        let rate = rejected as f64 / n;
+        // 3·χ²₂ against χ²₂ at α = 1 %: the model's own test rejects 21 % (e^{−9.21/6}).
+        let own_rate = own_rejected as f64 / n;
+        assert!((own_rate - 0.215).abs() < 0.01, "{own_rate}");
+        assert!(rate > 0.5 * alpha && rate < 1.3 * alpha, "{rate}");
     }
 
     #[test]
