@@ -86,6 +86,12 @@ pub fn innovation_nll(mahalanobis: f64, l_diagonal: impl Iterator<Item = f64>, r
 /// The arithmetic a step's equations are evaluated in. Both forms compute the same quantities;
 /// they differ in rounding only (see the module documentation).
 pub trait Form {
+    /// How the form keeps the Cholesky factor of S: nalgebra's `Cholesky` where it solves with
+    /// it, the factored matrix (lower triangle; the upper keeps S) where it inverts.
+    type Factor<R: Dim>
+    where
+        DefaultAllocator: Allocator<R, R>;
+
     /// How the form keeps S⁻¹: the matrix where it forms it, nothing where it solves with the
     /// Cholesky factor instead.
     type Inverse<R: Dim>
@@ -129,9 +135,19 @@ pub trait Form {
     where
         DefaultAllocator: Allocator<N, N>;
 
+    /// The Cholesky factor of S, `None` where S is not positive definite.
+    fn factor<R: Dim>(s: OMatrix<f64, R, R>) -> Option<Self::Factor<R>>
+    where
+        DefaultAllocator: Allocator<R, R>;
+
+    /// The factor's lower triangle L (S = L Lᵀ); entries above the diagonal are not L's.
+    fn lower<R: Dim>(chol: &Self::Factor<R>) -> &OMatrix<f64, R, R>
+    where
+        DefaultAllocator: Allocator<R, R>;
+
     /// (S⁻¹ as the form keeps it, S⁻¹ r, the gain K = P Cᵀ S⁻¹) from the Cholesky factor of S.
     fn apply_inverse<N: Dim, R: Dim>(
-        chol: &Cholesky<f64, R>,
+        chol: &Self::Factor<R>,
         r: &OVector<f64, R>,
         pct: &OMatrix<f64, N, R>,
     ) -> Inverted<Self, N, R>
@@ -164,6 +180,11 @@ pub struct Reference;
 pub struct Fast<const FMA: bool>;
 
 impl Form for Reference {
+    type Factor<R: Dim>
+        = Cholesky<f64, R>
+    where
+        DefaultAllocator: Allocator<R, R>;
+
     type Inverse<R: Dim>
         = ()
     where
@@ -219,6 +240,20 @@ impl Form for Reference {
         phi * p * phi_t
     }
 
+    fn factor<R: Dim>(s: OMatrix<f64, R, R>) -> Option<Cholesky<f64, R>>
+    where
+        DefaultAllocator: Allocator<R, R>,
+    {
+        s.cholesky()
+    }
+
+    fn lower<R: Dim>(chol: &Cholesky<f64, R>) -> &OMatrix<f64, R, R>
+    where
+        DefaultAllocator: Allocator<R, R>,
+    {
+        chol.l_dirty()
+    }
+
     fn apply_inverse<N: Dim, R: Dim>(
         chol: &Cholesky<f64, R>,
         r: &OVector<f64, R>,
@@ -246,6 +281,11 @@ impl Form for Reference {
 }
 
 impl<const FMA: bool> Form for Fast<FMA> {
+    type Factor<R: Dim>
+        = OMatrix<f64, R, R>
+    where
+        DefaultAllocator: Allocator<R, R>;
+
     type Inverse<R: Dim>
         = OMatrix<f64, R, R>
     where
@@ -303,8 +343,24 @@ impl<const FMA: bool> Form for Fast<FMA> {
     }
 
     #[inline(always)]
+    fn factor<R: Dim>(s: OMatrix<f64, R, R>) -> Option<OMatrix<f64, R, R>>
+    where
+        DefaultAllocator: Allocator<R, R>,
+    {
+        kernel::cholesky(s)
+    }
+
+    #[inline(always)]
+    fn lower<R: Dim>(chol: &OMatrix<f64, R, R>) -> &OMatrix<f64, R, R>
+    where
+        DefaultAllocator: Allocator<R, R>,
+    {
+        chol
+    }
+
+    #[inline(always)]
     fn apply_inverse<N: Dim, R: Dim>(
-        chol: &Cholesky<f64, R>,
+        chol: &OMatrix<f64, R, R>,
         r: &OVector<f64, R>,
         pct: &OMatrix<f64, N, R>,
     ) -> (OMatrix<f64, R, R>, OVector<f64, R>, OMatrix<f64, N, R>)
@@ -312,7 +368,7 @@ impl<const FMA: bool> Form for Fast<FMA> {
         DefaultAllocator: Allocator<R, R> + Allocator<R> + Allocator<N, R> + Allocator<R, N>,
     {
         // S⁻¹ once (R × R): every solve of the pass becomes a small product.
-        let s_inv = kernel::spd_inverse(chol.l_dirty());
+        let s_inv = kernel::spd_inverse(chol);
         let s_inv_r = Self::mul(&s_inv, r);
         let gain = Self::mul(pct, &s_inv);
         (s_inv, s_inv_r, gain)
@@ -403,8 +459,8 @@ where
     pub r: OVector<f64, R>,
     /// P⁻ Cᵀ.
     pub pct: OMatrix<f64, N, R>,
-    /// The Cholesky factor of S = C P⁻ Cᵀ + R.
-    pub chol: Cholesky<f64, R>,
+    /// The Cholesky factor of S = C P⁻ Cᵀ + R, as the form keeps it ([`Form::lower`] reads L).
+    pub chol: F::Factor<R>,
     /// S⁻¹ where the form forms it.
     pub s_inv: F::Inverse<R>,
     /// S⁻¹ r.
@@ -454,12 +510,12 @@ where
     let r = F::sub_mul(y - F::mul(h.c, x), h.d, u);
     let pct = F::mul(p, h.ct);
     let s = F::mul(h.c, &pct) + h.noise;
-    let chol = s.cholesky().ok_or(FilterError::NotPositiveDefinite)?;
+    let chol = F::factor(s).ok_or(FilterError::NotPositiveDefinite)?;
     let (s_inv, s_inv_r, gain) = F::apply_inverse(&chol, &r, &pct);
     // A non-finite innovation makes rᵀ S⁻¹ r, and so the term, non-finite.
     let nll = innovation_nll(
         r.dot(&s_inv_r),
-        chol.l_dirty().diagonal().iter().copied(),
+        F::lower(&chol).diagonal().iter().copied(),
         r.len(),
     );
     if !nll.is_finite() {

@@ -52,6 +52,39 @@ where
     out
 }
 
+/// The Cholesky factor of a symmetric S, always inlined: L in the lower triangle (the upper
+/// keeps S's entries, which nothing reads), `None` where a pivot is not positive. The same
+/// operations in the same order as nalgebra's `Cholesky::new` (column j less each earlier
+/// column k times L(j, k), then divided by √pivot), so the same bits; nalgebra's is an
+/// out-of-line call the pass's AVX2 variant cannot inline.
+#[inline(always)]
+pub fn cholesky<R: Dim>(mut s: OMatrix<f64, R, R>) -> Option<OMatrix<f64, R, R>>
+where
+    DefaultAllocator: Allocator<R, R>,
+{
+    let n = s.nrows();
+    for j in 0..n {
+        for k in 0..j {
+            let factor = -s[(j, k)];
+            for i in j..n {
+                // nalgebra's axpy: (a x) c + b y with c = b = 1, i.e. y + a x rounded twice.
+                s[(i, j)] += factor * s[(i, k)];
+            }
+        }
+        let pivot = s[(j, j)];
+        // NaN fails `>` too, as it fails nalgebra's `try_sqrt`.
+        if !(pivot > 0.0) {
+            return None;
+        }
+        let d = pivot.sqrt();
+        s[(j, j)] = d;
+        for i in j + 1..n {
+            s[(i, j)] /= d;
+        }
+    }
+    Some(s)
+}
+
 /// S⁻¹ = L⁻ᵀ L⁻¹ from the Cholesky factor L of S (its lower triangle; the upper is not read),
 /// inlined: W = L⁻¹ by forward substitution with R reciprocals, then Wᵀ W. nalgebra's
 /// `Cholesky::inverse` solves against the identity out of line, with a division per entry; in
@@ -175,6 +208,35 @@ mod tests {
                     "{got} vs {textbook}"
                 );
             }
+        }
+    }
+
+    /// The inlined factor is nalgebra's, bit for bit, and refuses what nalgebra refuses.
+    fn check_factor<const R: usize>(s: SMatrix<f64, R, R>) {
+        let ours = cholesky(s).unwrap().lower_triangle();
+        assert_eq!(ours, s.cholesky().unwrap().l());
+        let heap = DMatrix::from_column_slice(R, R, s.as_slice());
+        let heap_ours = cholesky(heap).unwrap().lower_triangle();
+        assert_eq!(heap_ours.as_slice(), ours.as_slice());
+    }
+
+    #[test]
+    fn the_inlined_cholesky_is_nalgebras() {
+        check_factor(SMatrix::<f64, 1, 1>::new(4e-6));
+        check_factor(SMatrix::<f64, 2, 2>::new(1.2e-6, 3e-9, 3e-9, 4.5e-3));
+        check_factor(SMatrix::<f64, 3, 3>::new(
+            4.0, 1.0, 0.5, 1.0, 3.0, -0.2, 0.5, -0.2, 2.0,
+        ));
+        let a = SMatrix::<f64, 4, 4>::from_fn(|i, j| ((i * 4 + j) as f64 * 0.37).sin());
+        check_factor(a * a.transpose() + SMatrix::<f64, 4, 4>::identity() * 0.1);
+        // Indefinite, singular and NaN: no factor.
+        for bad in [
+            SMatrix::<f64, 2, 2>::new(1.0, 2.0, 2.0, 1.0),
+            SMatrix::<f64, 2, 2>::new(1.0, 1.0, 1.0, 1.0),
+            SMatrix::<f64, 2, 2>::new(f64::NAN, 0.0, 0.0, 1.0),
+        ] {
+            assert!(cholesky(bad).is_none());
+            assert!(bad.cholesky().is_none());
         }
     }
 

@@ -544,7 +544,7 @@ where
             }
         }
         if let Some(observe) = observe.as_deref_mut() {
-            let l = inn.chol.l();
+            let l = inn.chol.lower_triangle();
             observe(&Observed {
                 sample: step,
                 in_nll: counts,
