@@ -58,6 +58,10 @@ pub struct Counts {
     /// Estimates whose fault is a model mismatch (`fault.kind` = `mismatch`).
     #[serde(default)]
     pub mismatch_windows: u64,
+    /// Alarm windows whose change-point search was deferred because the measurement had
+    /// waited (the daemon was behind; the search ran on a later alarm window).
+    #[serde(default)]
+    pub deferred_searches: u64,
     /// Fault events published.
     pub fault_events: u64,
     /// Estimates or fault events the sink failed to publish.
@@ -107,6 +111,9 @@ pub struct Totals {
     /// Estimates whose fault is a model mismatch.
     #[serde(default)]
     pub mismatch_windows: u64,
+    /// Alarm windows whose change-point search was deferred.
+    #[serde(default)]
+    pub deferred_searches: u64,
     /// Estimates or fault events the sink failed to publish.
     pub publish_errors: u64,
     /// Streams started over because `t` jumped back.
@@ -126,6 +133,7 @@ impl Totals {
         self.failed_fits += c.failed_fits;
         self.inadequate_windows += c.inadequate_windows;
         self.mismatch_windows += c.mismatch_windows;
+        self.deferred_searches += c.deferred_searches;
         self.publish_errors += c.publish_errors;
         self.time_resets += c.time_resets;
         self.dropped += c.dropped;
@@ -190,6 +198,7 @@ pub(crate) struct Stats {
     pub fit_micros: u64,
     pub inadequate_windows: u64,
     pub mismatch_windows: u64,
+    pub deferred_searches: u64,
     pub fault_events: u64,
     pub publish_errors: u64,
     pub time_resets: u64,
@@ -340,8 +349,16 @@ impl StreamShared {
                 }
             };
             done += 1;
-            let fit = Some(i) == newest || queued.elapsed() < self.catch_up;
+            let waited = queued.elapsed();
+            let fit = Some(i) == newest || waited < self.catch_up;
+            // Behind by more than a tenth of `catch_up`: the change-point search waits for a
+            // later alarm window (a fleet faulting at once sheds searches before fits).
+            engine
+                .monitor
+                .estimator_mut()
+                .defer_search(waited >= self.catch_up / 10);
             let failed_before = engine.monitor.estimator().failed_fits();
+            let deferred_before = engine.monitor.estimator().deferred_searches();
             let resets_before = engine.monitor.estimator().window_resets();
             let result = engine.monitor.step(job.t, &job.u, &job.y, fit, job.held);
             let (estimate, fault_event, learnt) = match result {
@@ -402,6 +419,7 @@ impl StreamShared {
             s.fault_events += fault_event.is_some() as u64;
             s.inadequate_windows += estimate.adequacy.as_ref().is_some_and(|a| !a.adequate) as u64;
             s.mismatch_windows += (estimate.fault.kind == Some(FaultKind::Mismatch)) as u64;
+            s.deferred_searches += estimator.deferred_searches() - deferred_before;
             s.last_estimate = Some(estimate);
         }
         done
@@ -428,6 +446,7 @@ fn counts(s: &Stats) -> Counts {
         mean_fit_micros: (s.fits > 0).then(|| s.fit_micros as f64 / s.fits as f64),
         inadequate_windows: s.inadequate_windows,
         mismatch_windows: s.mismatch_windows,
+        deferred_searches: s.deferred_searches,
         fault_events: s.fault_events,
         publish_errors: s.publish_errors,
         time_resets: s.time_resets,

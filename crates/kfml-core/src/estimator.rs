@@ -299,6 +299,10 @@ pub struct Estimator {
     history: VecDeque<f64>,
     /// Whether the last step ran a change-point search.
     searched: bool,
+    /// Whether change-point searches are deferred ([`Estimator::defer_search`]).
+    search_deferred: bool,
+    /// Alarm windows whose search was deferred.
+    deferred_searches: u64,
     /// Whether the last change-point search explains its window (decisive, and its split fit
     /// adequate): an inadequate window is then a parameter fault, not a mismatch.
     change_explains: bool,
@@ -375,6 +379,8 @@ impl Estimator {
             .then(|| Isolator::new(IsolateConfig::new(cfg.detect.alpha_name, cfg.detect.alpha))),
             history: VecDeque::with_capacity((cfg.window + 1) * k),
             searched: false,
+            search_deferred: false,
+            deferred_searches: 0,
             change_explains: false,
             fitted: false,
             baseline: BaselineState::Nominal,
@@ -803,6 +809,21 @@ impl Estimator {
         self.isolator.as_ref()?.last()
     }
 
+    /// Defers (or, with `false`, resumes) the change-point search of later steps: while
+    /// deferred, an alarm window keeps the last search's named set and onset (a fault just
+    /// raised is active with nothing named yet) and the search runs on the first alarm window
+    /// after. A daemon that has fallen behind defers searches, so that a fleet faulting in the
+    /// same second sheds searches before it sheds fits.
+    pub fn defer_search(&mut self, defer: bool) {
+        self.search_deferred = defer;
+    }
+
+    /// Alarm windows passed over while change-point searches were deferred
+    /// ([`Estimator::defer_search`]).
+    pub fn deferred_searches(&self) -> u64 {
+        self.deferred_searches
+    }
+
     /// Whether the last step ran a change-point search.
     pub fn searched(&self) -> bool {
         self.searched
@@ -839,7 +860,11 @@ impl Estimator {
         let before = pre_change(&self.history, self.p_hat.len(), self.cfg.window)
             .unwrap_or_else(|| self.model.nominal());
         let w = &self.window;
-        if let Some(prior) = w.prior.as_ref() {
+        if self.search_deferred {
+            // Deferred (the daemon is behind): the last result stands, and the search runs on a
+            // later alarm window, as if this one had not been an alarm window for it.
+            self.deferred_searches += 1;
+        } else if let Some(prior) = w.prior.as_ref() {
             // A search the filter cannot run keeps the last result.
             self.searched = iso
                 .on_alarm(
@@ -1573,5 +1598,37 @@ mod tests {
                 "case {case}: worst relative difference {worst:e}"
             );
         }
+    }
+
+    #[test]
+    fn deferred_searches_wait_for_a_later_alarm_window() {
+        // Case a (θ and σ change at 10 s): the searches of the first alarm windows deferred,
+        // then resumed. Meanwhile the fault is active with nothing named; afterwards the
+        // searches name what the undeferred run names.
+        let data = case_data("a");
+        let model = Arc::new(robot());
+        let cfg = EstimatorConfig::default();
+        let plain = run(&data, cfg.clone());
+        let mut est = Estimator::new("test", model, cfg);
+        let mut alarms_deferred = 0;
+        let mut last = None;
+        for k in 0..data.len() {
+            let alarmed = est.fault().active;
+            // Defer over the first 8 windows that follow an active decision.
+            est.defer_search(alarmed && alarms_deferred < 8);
+            let e = est.step_data(&data, k, true).unwrap();
+            if alarmed && alarms_deferred < 8 {
+                alarms_deferred += 1;
+                if e.fault.active {
+                    assert!(!est.searched(), "k = {k}");
+                }
+            }
+            last = Some(e);
+        }
+        assert!(est.deferred_searches() >= 1 && est.deferred_searches() <= 8);
+        let (last, plain_last) = (last.unwrap(), plain.last().unwrap());
+        assert!(last.fault.active);
+        assert_eq!(last.fault.parameters, plain_last.fault.parameters);
+        assert_eq!(last.fault.parameters, vec!["theta", "sigma"]);
     }
 }
