@@ -377,7 +377,7 @@ impl Estimator {
             isolator: (cfg.detect.method == Method::Lrt
                 && WindowLikelihood::has_exact_gradient(&model))
             .then(|| Isolator::new(IsolateConfig::new(cfg.detect.alpha_name, cfg.detect.alpha))),
-            history: VecDeque::with_capacity((cfg.window + 1) * k),
+            history: VecDeque::with_capacity((cfg.window + 1) * 2 * k),
             searched: false,
             search_deferred: false,
             deferred_searches: 0,
@@ -857,8 +857,8 @@ impl Estimator {
             self.change_explains = false;
             return;
         }
-        let before = pre_change(&self.history, self.p_hat.len(), self.cfg.window)
-            .unwrap_or_else(|| self.model.nominal());
+        let (before, before_std) = pre_change(&self.history, self.p_hat.len(), self.cfg.window)
+            .unwrap_or_else(|| (self.model.nominal(), vec![f64::NAN; self.p_hat.len()]));
         let w = &self.window;
         if self.search_deferred {
             // Deferred (the daemon is behind): the last result stands, and the search runs on a
@@ -872,8 +872,9 @@ impl Estimator {
                     &mut self.lik,
                     prior,
                     w.span(),
-                    &before,
+                    (&before, &before_std),
                     &self.p_hat,
+                    &self.std,
                     nll_hat,
                 )
                 .unwrap_or(false);
@@ -922,7 +923,9 @@ impl Estimator {
         }
         let k = self.p_hat.len();
         self.history.extend(self.p_hat.iter().copied());
-        while self.history.len() > self.cfg.window * k {
+        self.history
+            .extend(self.std.iter().map(|s| s.unwrap_or(f64::NAN)));
+        while self.history.len() > self.cfg.window * 2 * k {
             self.history.pop_front();
         }
     }
@@ -1212,8 +1215,12 @@ impl Estimator {
 
 /// The pre-change estimate of the newest window: p̂ of the window that ended just before it
 /// begins (the oldest of the N entries of `history`, k values each), once the history is full.
-fn pre_change(history: &VecDeque<f64>, k: usize, window: usize) -> Option<Vec<f64>> {
-    (k > 0 && history.len() == window * k).then(|| history.iter().take(k).copied().collect())
+fn pre_change(history: &VecDeque<f64>, k: usize, window: usize) -> Option<(Vec<f64>, Vec<f64>)> {
+    (k > 0 && history.len() == window * 2 * k).then(|| {
+        let p = history.iter().take(k).copied().collect();
+        let std = history.iter().skip(k).take(k).copied().collect();
+        (p, std)
+    })
 }
 
 #[cfg(test)]

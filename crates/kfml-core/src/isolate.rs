@@ -55,7 +55,7 @@
 //! result replaces the named set.
 
 use nalgebra::{DMatrix, DVector};
-use statrs::distribution::{ChiSquared, ContinuousCDF};
+use statrs::distribution::{ChiSquared, ContinuousCDF, Normal};
 
 use crate::filter::FilterError;
 use crate::likelihood::{Observed, Span, Trace, WindowLikelihood, WindowPrior};
@@ -613,6 +613,12 @@ pub struct Isolator {
     last: Option<Search>,
     /// The decided hypothesis whose parameters are named.
     kept: Option<Hypothesis>,
+    /// The pre-change estimate of the search that decided `kept`, and its standard errors
+    /// (NaN where unknown).
+    kept_before: Vec<f64>,
+    kept_before_std: Vec<f64>,
+    /// The standard errors of the last search's pre-change estimate.
+    last_before_std: Vec<f64>,
     /// Window samples after the onset at the last search.
     after_at_last: usize,
     /// Whether the onset has left the window (the named set is kept).
@@ -633,6 +639,9 @@ impl Isolator {
             ws: Workspace::default(),
             last: None,
             kept: None,
+            kept_before: Vec::new(),
+            kept_before_std: Vec::new(),
+            last_before_std: Vec::new(),
             after_at_last: 0,
             settled: false,
             windows: 0,
@@ -687,6 +696,39 @@ impl Isolator {
             .count()
     }
 
+    /// Once the onset has left the filter span, the window's p̂ is an estimate of the parameters
+    /// after the change alone: a named pair keeps a member only where that estimate differs
+    /// from the pre-change estimate its search started from by more than z_{1−α/2} standard
+    /// errors of the difference, √(sᵢ² + s_beforeᵢ²) (the two windows are disjoint; s_before is
+    /// the pre-change window's own error, taken as 0 where unknown). A window straddling a change
+    /// can make a pair's split fit win by a burst of noise; the whole window after it says which
+    /// member moved. A single named parameter, or a member without a standard error, is kept.
+    fn confirm(&mut self, p_hat: &[f64], std: &[Option<f64>]) {
+        let Some(h) = self.kept.as_mut() else {
+            return;
+        };
+        if h.changed.len() < 2 || self.kept_before.len() != p_hat.len() {
+            return;
+        }
+        let z = Normal::standard().inverse_cdf(1.0 - self.cfg.alpha / 2.0);
+        let (before, before_std) = (&self.kept_before, &self.kept_before_std);
+        let moved = |i: usize| match std.get(i).copied().flatten() {
+            Some(s) if s > 0.0 => {
+                let sb = before_std
+                    .get(i)
+                    .copied()
+                    .filter(|v| v.is_finite())
+                    .unwrap_or(0.0);
+                (p_hat[i] - before[i]).abs() > z * (s * s + sb * sb).sqrt()
+            }
+            _ => true,
+        };
+        let kept: Vec<usize> = h.changed.iter().copied().filter(|&i| moved(i)).collect();
+        if !kept.is_empty() {
+            h.changed = kept;
+        }
+    }
+
     /// Takes one alarm window (`prior` and `span` the window fit's, `before` the pre-change
     /// estimate, `p_hat` and `nll_hat` the window's estimate and its NLL): searches when the rule
     /// asks for it and updates the named set; returns whether it searched.
@@ -697,8 +739,9 @@ impl Isolator {
         lik: &mut WindowLikelihood,
         prior: &WindowPrior,
         span: Span<'_>,
-        before: &[f64],
+        (before, before_std): (&[f64], &[f64]),
         p_hat: &[f64],
+        std: &[Option<f64>],
         nll_hat: f64,
     ) -> Result<bool, IsolateError> {
         if span.nll_from >= span.len() {
@@ -710,6 +753,7 @@ impl Isolator {
                 // The estimate is free of the change once its filter span is.
                 if self.onset().is_some_and(|(onset, _)| onset < span.t[0]) {
                     self.reference = Some(p_hat.to_vec());
+                    self.confirm(p_hat, std);
                 }
                 return Ok(false);
             };
@@ -745,7 +789,11 @@ impl Isolator {
                 // The onset left the window: name the last search's preferred hypothesis if
                 // still undecided, and keep it.
                 if self.kept.is_none() {
-                    self.kept = self.last.as_ref().map(|s| s.best().clone());
+                    if let Some(s) = &self.last {
+                        self.kept = Some(s.best().clone());
+                        self.kept_before.clone_from(&s.before);
+                        self.kept_before_std.clone_from(&self.last_before_std);
+                    }
                 }
                 self.settled = true;
                 return Ok(false);
@@ -793,9 +841,13 @@ impl Isolator {
             &mut self.ws,
         )?;
         self.searches += 1;
+        self.last_before_std.clear();
+        self.last_before_std.extend_from_slice(before_std);
         self.after_at_last = Self::after(span, s.best().onset);
         if s.decided {
             self.kept = Some(s.best().clone());
+            self.kept_before.clone_from(&s.before);
+            self.kept_before_std.clone_from(&self.last_before_std);
         }
         self.last = Some(s);
         Ok(true)
@@ -895,6 +947,43 @@ mod tests {
 
     /// The search on windows 1.2 s after a known change (seeds 1–5, before point = the truth):
     /// the changed set, τ̂ and the decision, printed, and what the module promises asserted.
+    #[test]
+    fn a_settled_pair_keeps_only_the_members_that_moved() {
+        // θ 1 → 0.8 (s = 0.004 after, 0.005 before), σ 1 → 0.93 (s = 0.12 and 0.11): z(θ) ≈ 31,
+        // z(σ) ≈ 0.43 < z_{0.995} = 2.58, so σ is dropped; a tenfold σ with θ 1 → 1.44 whose
+        // error the noise inflated (0.128 against 0.005 before) keeps both (z(θ) ≈ 3.4).
+        let pair = |before: &[f64], before_std: &[f64]| {
+            let mut iso = Isolator::new(IsolateConfig::default());
+            iso.kept = Some(Hypothesis {
+                changed: vec![0, 1],
+                onset_index: 1,
+                onset: 12.0,
+                censored: false,
+                interval: [12.0, 12.0],
+                after: vec![0.8, 1.0],
+                nll: 0.0,
+                profile: vec![],
+            });
+            iso.kept_before = before.to_vec();
+            iso.kept_before_std = before_std.to_vec();
+            iso
+        };
+        let mut iso = pair(&[1.0, 1.0], &[0.005, 0.11]);
+        iso.confirm(&[0.8, 0.93], &[Some(0.004), Some(0.12)]);
+        assert_eq!(iso.named(), Some(&[0usize][..]));
+        let mut iso = pair(&[1.0, 1.0], &[0.005, 0.11]);
+        iso.confirm(&[1.44, 11.5], &[Some(0.128), Some(1.51)]);
+        assert_eq!(iso.named(), Some(&[0usize, 1][..]));
+        // Neither moved: the pair stays (a named set is never emptied here).
+        let mut iso = pair(&[1.0, 1.0], &[0.005, 0.11]);
+        iso.confirm(&[1.001, 1.01], &[Some(0.004), Some(0.12)]);
+        assert_eq!(iso.named(), Some(&[0usize, 1][..]));
+        // Without a standard error a member is kept.
+        let mut iso = pair(&[1.0, 1.0], &[0.005, f64::NAN]);
+        iso.confirm(&[0.8, 0.93], &[Some(0.004), None]);
+        assert_eq!(iso.named(), Some(&[0usize, 1][..]));
+    }
+
     #[test]
     fn finds_the_changed_parameters_and_the_onset() {
         for (change, truth) in [
