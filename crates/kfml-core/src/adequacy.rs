@@ -62,6 +62,8 @@ pub struct Adequacy {
 impl Adequacy {
     /// Tests the standardised innovations `e` of a window (sample-major, `r` per sample) at
     /// level `alpha`. `None` when there is no whole sample.
+    // Out of line so that a profile attributes the step's parts (scripts/callgrind-parts.py).
+    #[inline(never)]
     pub fn assess(e: &[f64], r: usize, alpha: f64) -> Option<Adequacy> {
         if r == 0 || e.len() < r {
             return None;

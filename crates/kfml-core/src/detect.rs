@@ -331,6 +331,8 @@ impl Detector {
     }
 
     /// Takes one window's evidence and returns the decision.
+    // Out of line so that a profile attributes the step's parts (scripts/callgrind-parts.py).
+    #[inline(never)]
     pub fn observe(&mut self, ev: WindowEvidence<'_>) -> FaultStatus {
         let fired = self.fires(&ev);
         for (i, z) in self.last_z.iter_mut().enumerate() {

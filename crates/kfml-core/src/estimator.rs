@@ -837,6 +837,8 @@ impl Estimator {
     /// Under `lrt`, replaces the detector's naming by the change-point search's: while the
     /// fault is active the search runs by its rule ([`crate::isolate`]) and its decided set is
     /// named (none while undecided); a cleared fault forgets it.
+    // Out of line so that a profile attributes the step's parts (scripts/callgrind-parts.py).
+    #[inline(never)]
     fn isolate(&mut self, nll_hat: f64) {
         self.searched = false;
         let Some(iso) = self.isolator.as_mut() else {
@@ -1093,6 +1095,8 @@ impl Estimator {
     }
 
     /// NLL at `p` of the window of the last fit, with the same window prior.
+    // Out of line so that a profile attributes the step's parts (scripts/callgrind-parts.py).
+    #[inline(never)]
     pub fn nll_at(&mut self, p: &[f64]) -> Option<f64> {
         let w = &self.window;
         self.lik
@@ -1102,6 +1106,8 @@ impl Estimator {
 
     /// The window filter at p̂: filtered state at the newest sample and the smoothed window;
     /// the adequacy tests of its standardised innovations go to `self.adequacy`.
+    // Out of line so that a profile attributes the step's parts (scripts/callgrind-parts.py).
+    #[inline(never)]
     fn window_pass(&mut self) -> Option<(Gaussian, Option<Smoothed>)> {
         let w = &self.window;
         let innovations = &mut self.innovations;
@@ -1164,6 +1170,8 @@ impl Estimator {
     }
 
     /// Advances the running filter to the newest sample with p̂ and stores its estimate there.
+    // Out of line so that a profile attributes the step's parts (scripts/callgrind-parts.py).
+    #[inline(never)]
     fn advance_running_filter(&mut self) -> Gaussian {
         let len = self.buffer.len();
         let rf = &mut self.running;

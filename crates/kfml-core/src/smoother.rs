@@ -31,6 +31,8 @@ pub fn rts(trace: &Trace, from: usize) -> Vec<Gaussian> {
 /// The smoothed means alone of the trace's samples `from..`: the mean recursion needs the
 /// gains but not the smoothed covariances, so these are skipped; the means are those of
 /// [`rts`], bit for bit. What an estimate publishes (`smoothed.x`).
+// Out of line so that a profile attributes the step's parts (scripts/callgrind-parts.py).
+#[inline(never)]
 pub fn rts_means(trace: &Trace, from: usize) -> Vec<Vec<f64>> {
     let mut out: Vec<Vec<f64>> = trace
         .filtered
