@@ -155,6 +155,25 @@ pub struct IsolationRow {
     pub search_micros_median: Option<f64>,
     /// 95th percentile of the search's wall time, µs.
     pub search_micros_p95: Option<f64>,
+    /// Each run's isolation, in seed order.
+    pub per_seed: Vec<SeedIsolation>,
+}
+
+/// How the change-point search named the fault in one run.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedIsolation {
+    /// The run's seed.
+    pub seed: u64,
+    /// The first set of parameters named from the fault on (empty: none named).
+    pub first_named: Vec<String>,
+    /// Whether it equals the changed set.
+    pub first_named_correct: bool,
+    /// Delay from the fault to the first window naming exactly the changed set, seconds.
+    pub correct_delay: Option<f64>,
+    /// |τ̂ − τ| at the first window naming parameters, seconds.
+    pub onset_error: Option<f64>,
+    /// Faulty windows naming a parameter that did not change.
+    pub wrongly_named_windows: usize,
 }
 
 /// The evaluation's result.
@@ -272,26 +291,50 @@ fn isolation_row(
     is_faulty: &dyn Fn(&WindowRecord) -> bool,
     searches: &[usize],
     search_micros: &mut [f64],
+    seeds: &[u64],
 ) -> IsolationRow {
     let eps = 1e-9;
     let (mut first_ok, mut never, mut wrong, mut faulty) = (0usize, 0usize, 0usize, 0usize);
     let (mut delays, mut onset_errors) = (vec![], vec![]);
-    for run in runs {
+    let mut per_seed = Vec::with_capacity(runs.len());
+    for (run, &seed) in runs.iter().zip(seeds) {
         let after: Vec<&WindowRecord> = run.iter().filter(|w| w.t >= tf - eps).collect();
+        let mut one = SeedIsolation {
+            seed,
+            first_named: vec![],
+            first_named_correct: false,
+            correct_delay: None,
+            onset_error: None,
+            wrongly_named_windows: 0,
+        };
         if let Some(w) = after.iter().find(|w| w.named.iter().any(|&n| n)) {
-            first_ok += (w.named == changed) as usize;
+            one.first_named_correct = w.named == changed;
+            first_ok += one.first_named_correct as usize;
+            one.first_named = names
+                .iter()
+                .zip(&w.named)
+                .filter(|(_, &n)| n)
+                .map(|(n, _)| n.to_string())
+                .collect();
             if let Some(onset) = w.onset {
+                one.onset_error = Some((onset - tf).abs());
                 onset_errors.push((onset - tf).abs());
             }
         }
         match after.iter().find(|w| w.named == changed) {
-            Some(w) => delays.push(w.t - tf),
+            Some(w) => {
+                one.correct_delay = Some(w.t - tf);
+                delays.push(w.t - tf);
+            }
             None => never += 1,
         }
         for w in run.iter().filter(|w| is_faulty(w)) {
             faulty += 1;
-            wrong += w.named.iter().zip(changed).any(|(&n, &c)| n && !c) as usize;
+            let misnamed = w.named.iter().zip(changed).any(|(&n, &c)| n && !c);
+            wrong += misnamed as usize;
+            one.wrongly_named_windows += misnamed as usize;
         }
+        per_seed.push(one);
     }
     IsolationRow {
         changed: names
@@ -310,6 +353,7 @@ fn isolation_row(
         searches_per_run: searches.iter().sum::<usize>() as f64 / runs.len().max(1) as f64,
         search_micros_median: percentile(&mut search_micros.to_vec(), 0.5),
         search_micros_p95: percentile(search_micros, 0.95),
+        per_seed,
     }
 }
 
@@ -608,6 +652,7 @@ pub fn evaluate(
                 &is_faulty,
                 &searches,
                 &mut search_micros,
+                &cfg.seeds,
             ));
         }
     }
