@@ -289,8 +289,7 @@ fn isolation_row(
     changed: &[bool],
     tf: f64,
     is_faulty: &dyn Fn(&WindowRecord) -> bool,
-    searches: &[usize],
-    search_micros: &mut [f64],
+    (searches, search_micros): (&[usize], &mut [f64]),
     seeds: &[u64],
 ) -> IsolationRow {
     let eps = 1e-9;
@@ -650,8 +649,7 @@ pub fn evaluate(
                 &changed,
                 tf,
                 &is_faulty,
-                &searches,
-                &mut search_micros,
+                (&searches, &mut search_micros),
                 &cfg.seeds,
             ));
         }
