@@ -104,10 +104,7 @@ fn peak_rss_mb(pid: u32) -> f64 {
 }
 
 fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+    kfml_core::stats::quantile_sorted(sorted, q).unwrap_or(f64::NAN)
 }
 
 fn summary(name: &str, mut v: Vec<f64>) -> String {

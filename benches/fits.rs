@@ -22,7 +22,7 @@ use kfml_core::sim::{simulate, Scenario};
 
 fn quantiles(mut v: Vec<f64>) -> (f64, f64, f64, f64) {
     v.sort_by(f64::total_cmp);
-    let q = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+    let q = |q: f64| kfml_core::stats::quantile_sorted(&v, q).unwrap_or(f64::NAN);
     (q(0.5), q(0.9), q(0.99), q(1.0))
 }
 

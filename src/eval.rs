@@ -25,6 +25,7 @@ use kfml_core::detect::{DetectConfig, FaultKind, Method, WindowEvidence};
 use kfml_core::estimator::{Estimator, EstimatorConfig};
 use kfml_core::model::Model;
 use kfml_core::sim::{simulate, Scenario, SimError};
+use kfml_core::stats::quantile as percentile;
 use kfml_core::wire::BaselineStatus;
 
 /// The windows of one run, its number of failed fits, the wall times of its change-point
@@ -270,15 +271,6 @@ fn run_one(
         search_micros,
         est.baseline().cloned(),
     ))
-}
-
-fn percentile(v: &mut [f64], q: f64) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    let idx = ((v.len() - 1) as f64 * q).round() as usize;
-    Some(v[idx])
 }
 
 /// The isolation figures of the estimator's own decision over `runs`, for a fault at `tf`

@@ -517,11 +517,7 @@ fn state_names(inp: &ReportInputs) -> Vec<String> {
 /// The q-quantile of the finite values (0 if none).
 fn quantile(mut v: Vec<f64>, q: f64) -> f64 {
     v.retain(|x| x.is_finite());
-    if v.is_empty() {
-        return 0.0;
-    }
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * q).round() as usize]
+    kfml_core::stats::quantile(&mut v, q).unwrap_or(0.0)
 }
 
 fn state_error_figure(inp: &ReportInputs, truth: &TruthSeries) -> Result<String> {

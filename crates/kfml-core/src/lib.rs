@@ -29,6 +29,7 @@
 //!   discretisations at p, then one [`pass`]);
 //! - [`fit`]: BFGS (argmin) over unconstrained coordinates, standard errors from the Hessian;
 //! - [`smoother`]: the RTS smoother over the window;
+//! - [`stats`]: the quantile rule of the printed figures;
 //! - [`adequacy`]: whether the model at p̂ explains the window (NIS and whiteness tests);
 //! - [`detect`]: the fault decision (the paper's threshold rule, Wald, likelihood ratio);
 //! - [`isolate`]: which parameters changed and when — the change-point search of the `lrt`
@@ -89,6 +90,7 @@ pub mod settings;
 pub mod sim;
 pub mod sink;
 pub mod smoother;
+pub mod stats;
 pub mod wire;
 
 #[cfg(test)]
