@@ -12,7 +12,6 @@ use std::sync::{Arc, Mutex, RwLock};
 
 use anyhow::{Context, Result};
 use tracing::{debug, info, warn};
-use zenoh::bytes::Encoding;
 use zenoh::key_expr::KeyExpr;
 
 use kfml_core::baseline::Baseline;
@@ -21,6 +20,7 @@ use kfml_core::model::Model;
 
 use super::daemon::Queryable;
 use super::receiver::Receiver;
+use super::status::reply_json;
 use super::stream::lock;
 
 /// The streams' baselines, shared by the receiver, the fit workers and the queryables.
@@ -182,28 +182,8 @@ pub(super) async fn serve_baselines(
     while let Ok(query) = queryable.recv_async().await {
         let ke = query.key_expr().clone();
         let answers = store.matching(&ke, |id| keys.baseline(id));
-        if answers.is_empty() && !ke.is_wild() {
-            let body = serde_json::json!({
-                "error": "no baseline (nominal, still learning, or unknown stream)",
-                "key": ke.as_str(),
-            });
-            if let Err(e) = query
-                .reply_err(body.to_string())
-                .encoding(Encoding::APPLICATION_JSON)
-                .await
-            {
-                debug!("baseline reply failed: {e}");
-            }
-        }
-        for (key, json) in answers {
-            if let Err(e) = query
-                .reply(key, json)
-                .encoding(Encoding::APPLICATION_JSON)
-                .await
-            {
-                debug!("baseline reply failed: {e}");
-            }
-        }
+        let missing = "no baseline (nominal, still learning, or unknown stream)";
+        reply_json(&query, answers, missing, "baseline").await;
     }
 }
 
@@ -233,7 +213,7 @@ pub(super) async fn serve_relearn(
                 .filter(|id| KeyExpr::new(keys.relearn(id)).is_ok_and(|k| ke.intersects(&k)))
                 .collect()
         };
-        let mut replied = false;
+        let mut answers = Vec::new();
         for id in ids {
             let known = lock(&receiver).relearn(&id);
             let stored = store.remove(&id);
@@ -242,25 +222,9 @@ pub(super) async fn serve_relearn(
             }
             info!(stream = %id, "relearning the baseline (asked over {ke})");
             let body = serde_json::json!({"stream": id, "baseline": "learning"});
-            replied = true;
-            if let Err(e) = query
-                .reply(keys.relearn(&id), body.to_string())
-                .encoding(Encoding::APPLICATION_JSON)
-                .await
-            {
-                debug!("relearn reply failed: {e}");
-            }
+            answers.push((keys.relearn(&id), body.to_string()));
         }
-        if !replied && !ke.is_wild() {
-            let body = serde_json::json!({"error": "unknown stream", "key": ke.as_str()});
-            if let Err(e) = query
-                .reply_err(body.to_string())
-                .encoding(Encoding::APPLICATION_JSON)
-                .await
-            {
-                debug!("relearn reply failed: {e}");
-            }
-        }
+        reply_json(&query, answers, "unknown stream", "relearn").await;
     }
 }
 

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use tracing::debug;
 use zenoh::bytes::Encoding;
 use zenoh::key_expr::KeyExpr;
+use zenoh::query::Query;
 
 use super::daemon::Queryable;
 use super::registry::Registry;
@@ -45,27 +46,36 @@ pub(super) async fn serve_status(queryable: Queryable, registry: Arc<Registry>) 
                     .collect()
             }
         };
-        if answers.is_empty() && !query.key_expr().is_wild() {
-            let body = serde_json::json!({
-                "error": "unknown stream",
-                "key": query.key_expr().as_str(),
-            });
-            if let Err(e) = query
-                .reply_err(body.to_string())
-                .encoding(Encoding::APPLICATION_JSON)
-                .await
-            {
-                debug!("status reply failed: {e}");
-            }
+        reply_json(&query, answers, "unknown stream", "status").await;
+    }
+}
+
+/// Replies to `query` with each (key, JSON) answer; a get on one key (no wildcard) that matched
+/// nothing gets an error reply `{"error": missing, "key"}`. `what` names the queryable in the
+/// debug log of a failed reply. Shared by the status, baseline and relearn queryables.
+pub(super) async fn reply_json(
+    query: &Query,
+    answers: Vec<(String, String)>,
+    missing: &str,
+    what: &str,
+) {
+    if answers.is_empty() && !query.key_expr().is_wild() {
+        let body = serde_json::json!({"error": missing, "key": query.key_expr().as_str()});
+        if let Err(e) = query
+            .reply_err(body.to_string())
+            .encoding(Encoding::APPLICATION_JSON)
+            .await
+        {
+            debug!("{what} reply failed: {e}");
         }
-        for (key, json) in answers {
-            if let Err(e) = query
-                .reply(key, json)
-                .encoding(Encoding::APPLICATION_JSON)
-                .await
-            {
-                debug!("status reply failed: {e}");
-            }
+    }
+    for (key, json) in answers {
+        if let Err(e) = query
+            .reply(key, json)
+            .encoding(Encoding::APPLICATION_JSON)
+            .await
+        {
+            debug!("{what} reply failed: {e}");
         }
     }
 }
