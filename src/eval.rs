@@ -285,48 +285,40 @@ fn isolation_row(
     seeds: &[u64],
 ) -> IsolationRow {
     let eps = 1e-9;
-    let (mut first_ok, mut never, mut wrong, mut faulty) = (0usize, 0usize, 0usize, 0usize);
-    let (mut delays, mut onset_errors) = (vec![], vec![]);
-    let mut per_seed = Vec::with_capacity(runs.len());
-    for (run, &seed) in runs.iter().zip(seeds) {
-        let after: Vec<&WindowRecord> = run.iter().filter(|w| w.t >= tf - eps).collect();
-        let mut one = SeedIsolation {
-            seed,
-            first_named: vec![],
-            first_named_correct: false,
-            correct_delay: None,
-            onset_error: None,
-            wrongly_named_windows: 0,
-        };
-        if let Some(w) = after.iter().find(|w| w.named.iter().any(|&n| n)) {
-            one.first_named_correct = w.named == changed;
-            first_ok += one.first_named_correct as usize;
-            one.first_named = names
-                .iter()
-                .zip(&w.named)
-                .filter(|(_, &n)| n)
-                .map(|(n, _)| n.to_string())
-                .collect();
-            if let Some(onset) = w.onset {
-                one.onset_error = Some((onset - tf).abs());
-                onset_errors.push((onset - tf).abs());
+    let mut faulty = 0usize;
+    let per_seed: Vec<SeedIsolation> = runs
+        .iter()
+        .zip(seeds)
+        .map(|(run, &seed)| {
+            let after: Vec<&WindowRecord> = run.iter().filter(|w| w.t >= tf - eps).collect();
+            let first = after.iter().find(|w| w.named.iter().any(|&n| n));
+            let faulty_windows: Vec<&WindowRecord> = run.iter().filter(|w| is_faulty(w)).collect();
+            faulty += faulty_windows.len();
+            SeedIsolation {
+                seed,
+                first_named: first.map_or(vec![], |w| {
+                    names
+                        .iter()
+                        .zip(&w.named)
+                        .filter(|(_, &n)| n)
+                        .map(|(n, _)| n.to_string())
+                        .collect()
+                }),
+                first_named_correct: first.is_some_and(|w| w.named == changed),
+                correct_delay: after.iter().find(|w| w.named == changed).map(|w| w.t - tf),
+                onset_error: first.and_then(|w| w.onset).map(|onset| (onset - tf).abs()),
+                wrongly_named_windows: faulty_windows
+                    .iter()
+                    .filter(|w| w.named.iter().zip(changed).any(|(&n, &c)| n && !c))
+                    .count(),
             }
-        }
-        match after.iter().find(|w| w.named == changed) {
-            Some(w) => {
-                one.correct_delay = Some(w.t - tf);
-                delays.push(w.t - tf);
-            }
-            None => never += 1,
-        }
-        for w in run.iter().filter(|w| is_faulty(w)) {
-            faulty += 1;
-            let misnamed = w.named.iter().zip(changed).any(|(&n, &c)| n && !c);
-            wrong += misnamed as usize;
-            one.wrongly_named_windows += misnamed as usize;
-        }
-        per_seed.push(one);
-    }
+        })
+        .collect();
+    let first_ok = per_seed.iter().filter(|p| p.first_named_correct).count();
+    let mut delays: Vec<f64> = per_seed.iter().filter_map(|p| p.correct_delay).collect();
+    let never = per_seed.len() - delays.len();
+    let mut onset_errors: Vec<f64> = per_seed.iter().filter_map(|p| p.onset_error).collect();
+    let wrong: usize = per_seed.iter().map(|p| p.wrongly_named_windows).sum();
     IsolationRow {
         changed: names
             .iter()
