@@ -302,17 +302,25 @@ impl Baseline {
         scratch: &'a mut EvidenceScratch,
     ) -> Option<WindowEvidence<'a>> {
         let k = ev.estimate.len();
+        // The scratch's buffers are refilled in place: this runs on every window.
+        scratch.nominal.clear();
         if method == crate::detect::Method::Threshold {
-            scratch.nominal = self.reference();
+            scratch
+                .nominal
+                .extend(self.parameters.values().map(|b| b.reference));
             return Some(WindowEvidence {
                 nominal: &scratch.nominal,
                 ..ev
             });
         }
         let score = self.score(domains, ev.estimate, ev.std)?;
-        scratch.estimate = score.parameters.iter().map(|s| s.u).collect();
-        scratch.std = vec![Some(1.0); k];
-        scratch.nominal = vec![0.0; k];
+        scratch.estimate.clear();
+        scratch
+            .estimate
+            .extend(score.parameters.iter().map(|s| s.u));
+        scratch.std.clear();
+        scratch.std.resize(k, Some(1.0));
+        scratch.nominal.resize(k, 0.0);
         Some(WindowEvidence {
             t: ev.t,
             estimate: &scratch.estimate,
