@@ -43,6 +43,8 @@ struct WindowRecord {
     nll_nominal: Option<f64>,
     /// √diag(I⁻¹) at the true parameters.
     crlb_sd: Vec<Option<f64>>,
+    /// √diag(I⁻¹) at p̂: the standard errors the expected (Fisher) information would give.
+    fisher_std: Vec<Option<f64>>,
     p_true: Vec<f64>,
     /// The model's adequacy at p̂ (None where the fit failed), as the estimator judged it (against
     /// the learnt healthy levels once a baseline is learnt).
@@ -77,6 +79,11 @@ pub struct ParameterAccuracy {
     pub bias_ratio: Option<f64>,
     /// Share of windows with p̂ within ±5 % of the truth.
     pub within_5pct: f64,
+    /// Share of windows whose p̂ ± 2 std (the published, observed-information std) covers the
+    /// truth; 95.4 % for a normal estimate with the right std. None where no std was published.
+    pub covered_2std: Option<f64>,
+    /// The same with the std from the expected (Fisher) information at p̂.
+    pub covered_2std_fisher: Option<f64>,
 }
 
 /// Accuracy in one regime.
@@ -242,21 +249,25 @@ fn run_one(
         }
         let Some(fit) = &e.fit else { continue };
         let truth = p_true[k * np..(k + 1) * np].to_vec();
-        let crlb_sd = match est.fisher_at(&truth).and_then(|i| i.cholesky()) {
+        let mut inverse_sd = |p: &[f64]| match est.fisher_at(p).and_then(|i| i.cholesky()) {
             Some(ch) => {
                 let cov = ch.inverse();
                 (0..np).map(|i| Some(cov[(i, i)].sqrt())).collect()
             }
             None => vec![None; np],
         };
+        let crlb_sd = inverse_sd(&truth);
+        let p_hat: Vec<f64> = e.parameters.values().copied().collect();
+        let fisher_std = inverse_sd(&p_hat);
         out.push(WindowRecord {
             t: e.t,
             t_start: e.window.t_start,
-            p_hat: e.parameters.values().copied().collect(),
+            p_hat,
             std: e.std.values().copied().collect(),
             nll_hat: fit.nll,
             nll_nominal: est.nll_at(&nominal),
             crlb_sd,
+            fisher_std,
             p_true: truth,
             adequacy: est.adequacy().cloned(),
             named: est.fault().deviating.clone(),
@@ -408,6 +419,7 @@ pub fn evaluate(
     let is_normal = |w: &WindowRecord| t_first.is_none_or(|tf| w.t < tf - eps);
     let is_faulty = |w: &WindowRecord| t_last.is_some_and(|tl| w.t_start >= tl - eps);
 
+    let share = |(hit, n): (usize, usize)| (n > 0).then(|| hit as f64 / n as f64);
     let mut accuracy = vec![];
     for (regime, select) in [
         ("normal", &is_normal as &dyn Fn(&WindowRecord) -> bool),
@@ -419,6 +431,8 @@ pub fn evaluate(
             let n_idx = runs.iter().map(Vec::len).max().unwrap_or(0);
             let (mut sum_var, mut n_var, mut crlb2, mut n_crlb) = (0.0, 0usize, 0.0, 0usize);
             let (mut bias, mut n, mut within, mut truth) = (0.0, 0usize, 0usize, f64::NAN);
+            // (covered, windows with a std) for the observed and the Fisher std.
+            let (mut cov_obs, mut cov_fisher) = ((0usize, 0usize), (0usize, 0usize));
             for idx in 0..n_idx {
                 let ws: Vec<&WindowRecord> = runs
                     .iter()
@@ -446,6 +460,15 @@ pub fn evaluate(
                         crlb2 += c * c;
                         n_crlb += 1;
                     }
+                    let err = (w.p_hat[i] - w.p_true[i]).abs();
+                    for (std, tally) in
+                        [(w.std[i], &mut cov_obs), (w.fisher_std[i], &mut cov_fisher)]
+                    {
+                        if let Some(sd) = std {
+                            tally.1 += 1;
+                            tally.0 += usize::from(err <= 2.0 * sd);
+                        }
+                    }
                 }
             }
             if n == 0 {
@@ -468,6 +491,8 @@ pub fn evaluate(
                 sd_ratio: crlb_sd.map(|c| sd / c),
                 bias_ratio: crlb_sd.map(|c| bias.abs() / c),
                 within_5pct: within as f64 / n as f64,
+                covered_2std: share(cov_obs),
+                covered_2std_fisher: share(cov_fisher),
             });
         }
         if !params.is_empty() {
@@ -678,14 +703,15 @@ impl EvalReport {
             "scenario {}: {} runs, {}; failed fits {}",
             self.scenario, self.runs, self.settings, self.failed_fits
         );
-        let _ = writeln!(s, "\n| regime | parameter | truth | windows | bias | sd | CRLB sd | sd/CRLB | abs(bias)/CRLB | within ±5 % |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "\n| regime | parameter | truth | windows | bias | sd | CRLB sd | sd/CRLB | abs(bias)/CRLB | within ±5 % | ±2 std covers (observed / Fisher) |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|");
+        let pct = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{:.1} %", 100.0 * v));
         let f = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.4}"));
         for r in &self.accuracy {
             for p in &r.parameters {
                 let _ = writeln!(
                     s,
-                    "| {} | {} | {} | {} | {:+.4} | {:.4} | {} | {} | {} | {:.1} % |",
+                    "| {} | {} | {} | {} | {:+.4} | {:.4} | {} | {} | {} | {:.1} % | {} / {} |",
                     r.regime,
                     p.name,
                     p.truth,
@@ -695,7 +721,9 @@ impl EvalReport {
                     f(p.crlb_sd),
                     f(p.sd_ratio),
                     f(p.bias_ratio),
-                    100.0 * p.within_5pct
+                    100.0 * p.within_5pct,
+                    pct(p.covered_2std),
+                    pct(p.covered_2std_fisher)
                 );
             }
         }
