@@ -79,10 +79,11 @@ pub struct ParameterAccuracy {
     pub bias_ratio: Option<f64>,
     /// Share of windows with p̂ within ±5 % of the truth.
     pub within_5pct: f64,
-    /// Share of windows whose p̂ ± 2 std (the published, observed-information std) covers the
-    /// truth; 95.4 % for a normal estimate with the right std. None where no std was published.
+    /// Share of windows whose p̂ ± 2 std (the published std, of the `information` setting)
+    /// covers the truth; 95.4 % for a normal estimate with the right std. None where no std
+    /// was published.
     pub covered_2std: Option<f64>,
-    /// The same with the std from the expected (Fisher) information at p̂.
+    /// The same with the std from the expected (Fisher) information at p̂ of the final estimate.
     pub covered_2std_fisher: Option<f64>,
 }
 
@@ -703,7 +704,7 @@ impl EvalReport {
             "scenario {}: {} runs, {}; failed fits {}",
             self.scenario, self.runs, self.settings, self.failed_fits
         );
-        let _ = writeln!(s, "\n| regime | parameter | truth | windows | bias | sd | CRLB sd | sd/CRLB | abs(bias)/CRLB | within ±5 % | ±2 std covers (observed / Fisher) |");
+        let _ = writeln!(s, "\n| regime | parameter | truth | windows | bias | sd | CRLB sd | sd/CRLB | abs(bias)/CRLB | within ±5 % | ±2 std covers (published / Fisher at p̂) |");
         let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|");
         let pct = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{:.1} %", 100.0 * v));
         let f = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.4}"));

@@ -29,6 +29,42 @@ use crate::filter::FilterError;
 use crate::likelihood::{Span, WindowLikelihood, WindowPrior};
 use crate::model::{Domain, Model};
 
+/// Which information matrix at p̂ gives the standard errors, the next window's warm start and
+/// the last Newton (or scoring) step of the fit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Information {
+    /// The expected (Fisher) information, accumulated by the fit's own last sensitivity pass
+    /// (no extra filter pass). Models without an exact gradient use the observed information.
+    #[default]
+    Fisher,
+    /// The observed information: the NLL's Hessian by differences of the exact gradient at p̂
+    /// (one extra filter pass per parameter).
+    Observed,
+}
+
+impl std::str::FromStr for Information {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "fisher" => Ok(Information::Fisher),
+            "observed" => Ok(Information::Observed),
+            _ => Err(format!(
+                "unknown information {s:?} (expected fisher or observed)"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for Information {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Information::Fisher => "fisher",
+            Information::Observed => "observed",
+        })
+    }
+}
+
 /// Settings of the optimiser.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FitOptions {
@@ -38,6 +74,8 @@ pub struct FitOptions {
     pub tol_grad: f64,
     /// Relative step of the central differences in z.
     pub fd_step: f64,
+    /// The information matrix behind the standard errors and the finishing step.
+    pub information: Information,
 }
 
 impl Default for FitOptions {
@@ -46,6 +84,7 @@ impl Default for FitOptions {
             max_iters: 100,
             tol_grad: 1e-5,
             fd_step: 1e-5,
+            information: Information::default(),
         }
     }
 }
@@ -177,6 +216,9 @@ struct Problem<'a> {
     /// Whether exact evaluations also accumulate the Fisher information (set by the solver
     /// around the line search of a long step).
     want_fisher: &'a Cell<bool>,
+    /// Whether every exact evaluation accumulates it ([`Information::Fisher`]): the fit then
+    /// ends with the information at p̂ from the pass that gave its gradient.
+    always_fisher: bool,
 }
 
 impl Problem<'_> {
@@ -212,11 +254,16 @@ impl Problem<'_> {
         self.fd_step * z.abs().max(1.0)
     }
 
+    /// Whether the next exact evaluation accumulates the Fisher information.
+    fn fisher_wanted(&self) -> bool {
+        self.always_fisher || self.want_fisher.get()
+    }
+
     /// NLL and its z-gradient in one sensitivity pass (exact models only), cached; with the
     /// Fisher information too while [`Problem::want_fisher`] is set.
     fn value_grad_z(&self, z: &[f64]) -> Result<(f64, Vec<f64>), FitError> {
         if let Some(e) = self.last.borrow().as_ref() {
-            if e.z.as_slice() == z && (e.fisher.is_some() || !self.want_fisher.get()) {
+            if e.z.as_slice() == z && (e.fisher.is_some() || !self.fisher_wanted()) {
                 return Ok((e.nll, e.grad.clone()));
             }
         }
@@ -224,7 +271,7 @@ impl Problem<'_> {
         let k = z.len();
         let p = self.params_of(z);
         let mut g = vec![0.0; k];
-        let mut info = self.want_fisher.get().then(|| DMatrix::zeros(k, k));
+        let mut info = self.fisher_wanted().then(|| DMatrix::zeros(k, k));
         let f = self.lik.borrow_mut().nll_grad(
             self.model,
             &p,
@@ -641,6 +688,29 @@ fn uncertainty(
     (std, spd_inverse_rows(hz))
 }
 
+/// Standard errors and the inverse z-information from the Fisher information in z, `fz` =
+/// J F_p J at p̂: the standard errors are √diag(F_p⁻¹) (no curvature term of the transform, as
+/// the expected information has none).
+fn fisher_uncertainty(
+    domains: &[Domain],
+    z: &[f64],
+    fz: &DMatrix<f64>,
+) -> (Vec<Option<f64>>, Option<Vec<Vec<f64>>>) {
+    let k = z.len();
+    let jac: Vec<f64> = domains.iter().zip(z).map(|(d, &z)| d.dp_dz(z)).collect();
+    let fp = DMatrix::from_fn(k, k, |i, j| fz[(i, j)] / (jac[i] * jac[j]));
+    let std = match fp.cholesky() {
+        Some(ch) => {
+            let cov = ch.inverse();
+            (0..k)
+                .map(|i| Some(cov[(i, i)].sqrt()).filter(|s| s.is_finite()))
+                .collect()
+        }
+        None => vec![None; k],
+    };
+    (std, spd_inverse_rows(fz))
+}
+
 /// The inverse of a symmetric positive definite matrix as rows (the solver's inverse-Hessian
 /// form), `None` when it is not positive definite.
 fn spd_inverse_rows(m: &DMatrix<f64>) -> Option<Vec<Vec<f64>>> {
@@ -686,6 +756,8 @@ pub fn fit_window(
         exact: WindowLikelihood::has_exact_gradient(model),
         last: &last,
         want_fisher: &want_fisher,
+        always_fisher: opts.information == Information::Fisher
+            && WindowLikelihood::has_exact_gradient(model),
     };
     let fail = |problem: &Problem, error: FitError| FitResult {
         p: start.to_vec(),
@@ -765,9 +837,19 @@ pub fn fit_window(
     // The gradient first: at ẑ it is the optimiser's last evaluation, still cached (after the
     // Hessian's perturbed passes it would cost a pass of its own).
     let gz = problem.grad_z(&z_hat);
-    let (std, inv_h) = match (gz, problem.hessian_z(&z_hat, nll)) {
+    let information = if problem.always_fisher {
+        // Cached with the gradient when ẑ was the last evaluation (a pass otherwise).
+        problem.fisher_z(&z_hat)
+    } else {
+        problem.hessian_z(&z_hat, nll)
+    };
+    let (std, inv_h) = match (gz, information) {
         (Ok(gz), Ok(hz)) => {
-            let out = uncertainty(&domains, &z_hat, &hz, &gz);
+            let out = if problem.always_fisher {
+                fisher_uncertainty(&domains, &z_hat, &hz)
+            } else {
+                uncertainty(&domains, &z_hat, &hz, &gz)
+            };
             if converged {
                 if let Some((z, f)) = newton_finish(&z_hat, nll, &hz, &gz) {
                     (z_hat, nll) = (z, f);
@@ -896,5 +978,86 @@ mod tests {
         let (std, inv) = uncertainty(&domains, &z, &hz, &[0.0, 0.0]);
         assert!((std[0].unwrap() - 0.5).abs() < 1e-12 && (std[1].unwrap() - 0.2).abs() < 1e-12);
         assert!(inv.is_some());
+    }
+
+    #[test]
+    fn fisher_standard_errors_are_the_inverse_information_in_natural_coordinates() {
+        // F_p with a correlation, mapped to z by J: the std must be √diag(F_p⁻¹).
+        let domains = [Domain::Positive, Domain::Interval(0.0, 10.0)];
+        let p = [2.0, 3.0];
+        let z: Vec<f64> = domains
+            .iter()
+            .zip(p)
+            .map(|(d, p)| d.to_unconstrained(p))
+            .collect();
+        let j: Vec<f64> = domains.iter().zip(&z).map(|(d, &z)| d.dp_dz(z)).collect();
+        let fp = [[4.0, 3.0], [3.0, 25.0]];
+        let fz = DMatrix::from_fn(2, 2, |a, b| j[a] * fp[a][b] * j[b]);
+        let (std, inv) = fisher_uncertainty(&domains, &z, &fz);
+        // F_p⁻¹ = [25, −3; −3, 4] / 91.
+        assert!(
+            (std[0].unwrap() - (25.0_f64 / 91.0).sqrt()).abs() < 1e-12,
+            "{std:?}"
+        );
+        assert!(
+            (std[1].unwrap() - (4.0_f64 / 91.0).sqrt()).abs() < 1e-12,
+            "{std:?}"
+        );
+        let inv = inv.unwrap();
+        let det = fz[(0, 0)] * fz[(1, 1)] - fz[(0, 1)] * fz[(1, 0)];
+        assert!((inv[0][0] - fz[(1, 1)] / det).abs() < 1e-9 * inv[0][0].abs());
+    }
+
+    #[test]
+    fn the_two_informations_give_their_own_standard_errors_and_fisher_costs_no_pass() {
+        let model = robot();
+        let data = case_data("a");
+        let mut lik = WindowLikelihood::new(&model);
+        let prior = WindowPrior::initial(&model);
+        let span = Span {
+            t: &data.t[..30],
+            u: &data.u[..30],
+            y: &data.y[..60],
+            nll_from: 0,
+        };
+        let fit_with = |lik: &mut WindowLikelihood, information| {
+            let opts = FitOptions {
+                information,
+                ..FitOptions::default()
+            };
+            fit_window(&model, lik, &prior, span, &model.initial(), None, &opts)
+        };
+        let fisher = fit_with(&mut lik, Information::Fisher);
+        let observed = fit_with(&mut lik, Information::Observed);
+        assert!(fisher.converged && observed.converged);
+        // The Fisher std is √diag(I⁻¹) of the window's expected information at p̂.
+        let mut g = [0.0; 2];
+        let mut info = DMatrix::zeros(2, 2);
+        lik.nll_grad(&model, &fisher.p, &prior, span, &mut g, Some(&mut info))
+            .unwrap();
+        let cov = info.cholesky().unwrap().inverse();
+        for i in 0..2 {
+            let (s, want) = (fisher.std[i].unwrap(), cov[(i, i)].sqrt());
+            assert!(
+                (s / want - 1.0).abs() < 1e-3,
+                "std {i}: {s} vs √(I⁻¹)ᵢᵢ {want}"
+            );
+        }
+        // The observed std is the inverse difference Hessian's: a different number, close.
+        for i in 0..2 {
+            let (f, o) = (fisher.std[i].unwrap(), observed.std[i].unwrap());
+            assert!(f != o && (f / o - 1.0).abs() < 0.2, "std {i}: {f} vs {o}");
+        }
+        // Both land on the same optimum; the observed information costs k = 2 more passes
+        // (forward differences of the gradient at p̂) unless BFGS took another path.
+        for i in 0..2 {
+            assert!((fisher.p[i] / observed.p[i] - 1.0).abs() < 1e-6);
+        }
+        assert!(
+            observed.evaluations >= fisher.evaluations + 2,
+            "{} vs {}",
+            observed.evaluations,
+            fisher.evaluations
+        );
     }
 }

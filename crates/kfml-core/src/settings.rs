@@ -13,6 +13,7 @@ use crate::baseline::BaselineChoice;
 use crate::detect::Method;
 use crate::discretize::Hold;
 use crate::estimator::{EstimatorConfig, PriorMode};
+use crate::fit::Information;
 
 /// The config-file section the estimator settings are written under (`estimator.alpha`).
 pub const SECTION: &str = "estimator";
@@ -56,6 +57,10 @@ pub struct EstimatorSettings {
     /// Maximum BFGS iterations per window.
     #[cfg_attr(feature = "clap", arg(long))]
     pub max_iters: Option<u64>,
+    /// Information matrix behind the standard errors: `fisher` (expected, no extra filter
+    /// pass) or `observed` (the NLL's Hessian by differences, one pass per parameter).
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub information: Option<Information>,
     /// BFGS gradient tolerance in the unconstrained coordinates (config file only: no flag).
     #[cfg_attr(feature = "clap", arg(skip))]
     pub tol_grad: Option<f64>,
@@ -184,6 +189,7 @@ impl EstimatorSettings {
         set(&mut base.detect.alpha_model, &self.alpha_model);
         set(&mut base.detect.persistence, &self.persistence);
         set(&mut base.fit.max_iters, &self.max_iters);
+        set(&mut base.fit.information, &self.information);
         set(&mut base.fit.tol_grad, &self.tol_grad);
         set(&mut base.smooth, &self.smooth);
         set(&mut base.hold, &self.hold);
@@ -215,6 +221,7 @@ impl From<&EstimatorConfig> for EstimatorSettings {
             alpha_model: Some(cfg.detect.alpha_model),
             persistence: Some(cfg.detect.persistence),
             max_iters: Some(cfg.fit.max_iters),
+            information: Some(cfg.fit.information),
             tol_grad: Some(cfg.fit.tol_grad),
             smooth: Some(cfg.smooth),
             hold: Some(cfg.hold),
@@ -429,7 +436,7 @@ mod tests {
         let e = serde_json::from_str::<EstimatorSettings>(r#"{"windw": 3}"#).unwrap_err();
         assert!(e.to_string().contains("windw"), "{e}");
         let all = serde_json::to_value(EstimatorSettings::default()).unwrap();
-        assert_eq!(all.as_object().unwrap().len(), 17);
+        assert_eq!(all.as_object().unwrap().len(), 18);
         let s: EstimatorSettings =
             serde_json::from_str(r#"{"baseline": "learn", "baseline_s": 8}"#).unwrap();
         assert_eq!(s.baseline, Some(BaselineChoice::Learn));
