@@ -294,6 +294,9 @@ where
     /// ∂r/∂pᵢ, ∂S/∂pᵢ of the sample (kept for the Fisher information).
     sens_r: OVector<f64, R>,
     sens_s: OMatrix<f64, R, R>,
+    /// S⁻¹ ∂S/∂pᵢ of the sample (the Fisher information's scratch, kept here so that adding a
+    /// sample's information allocates nothing).
+    si_s: OMatrix<f64, R, R>,
 }
 
 /// Copies `src` into `dst`, reusing its storage when the shape matches.
@@ -442,6 +445,7 @@ where
                 dp: OMatrix::zeros_generic(n, n),
                 sens_r: OVector::zeros_generic(r, U1),
                 sens_s: OMatrix::zeros_generic(r, r),
+                si_s: OMatrix::zeros_generic(r, r),
             }
         })
         .collect();
@@ -540,7 +544,7 @@ where
         if counts {
             nll += inn.nll;
             if let Some(f) = fisher.as_deref_mut() {
-                add_fisher::<FMA, N, M, R>(f, &params, &inn.s_inv);
+                add_fisher::<FMA, N, M, R>(f, &mut params, &inn.s_inv);
             }
         }
         if let Some(observe) = observe.as_deref_mut() {
@@ -655,7 +659,7 @@ fn sensitivity_update<const FMA: bool, N: Dim, M: Dim, R: Dim>(
 /// Adds one sample's Fisher information Σ ∂rᵢᵀ S⁻¹ ∂rⱼ + ½ tr(S⁻¹ ∂Sᵢ S⁻¹ ∂Sⱼ) to `f`.
 fn add_fisher<const FMA: bool, N: Dim, M: Dim, R: Dim>(
     f: &mut DMatrix<f64>,
-    params: &[Param<N, M, R>],
+    params: &mut [Param<N, M, R>],
     s_inv: &OMatrix<f64, R, R>,
 ) where
     DefaultAllocator: FilterAlloc<N, M, R>,
@@ -665,11 +669,22 @@ fn add_fisher<const FMA: bool, N: Dim, M: Dim, R: Dim>(
             <Fast<FMA> as Form>::mul($a, $b)
         };
     }
-    let si_s: Vec<OMatrix<f64, R, R>> = params.iter().map(|pi| mm!(s_inv, &pi.sens_s)).collect();
+    for pi in params.iter_mut() {
+        pi.si_s = mm!(s_inv, &pi.sens_s);
+    }
     for (i, pi) in params.iter().enumerate() {
         let si_r = mm!(s_inv, &pi.sens_r);
         for (j, pj) in params.iter().enumerate().take(i + 1) {
-            let v = pj.sens_r.dot(&si_r) + 0.5 * mm!(&si_s[i], &si_s[j]).trace();
+            // tr(A B) = Σ_ab A_ab B_ba, without forming the product (or a transpose).
+            let (a, b) = (&pi.si_s, &pj.si_s);
+            let n = a.nrows();
+            let mut tr = 0.0;
+            for c in 0..n {
+                for e in 0..n {
+                    tr += a[(c, e)] * b[(e, c)];
+                }
+            }
+            let v = pj.sens_r.dot(&si_r) + 0.5 * tr;
             f[(i, j)] += v;
             if i != j {
                 f[(j, i)] += v;
