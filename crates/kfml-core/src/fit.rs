@@ -1,5 +1,5 @@
 //! The window fit (paper eq. 6): minimise the window NLL with BFGS (argmin) over unconstrained
-//! coordinates z of the parameters, and standard errors from the NLL's Hessian at the optimum.
+//! coordinates z of the parameters, and standard errors from the information at the optimum.
 //!
 //! The solver is a BFGS on argmin's [`Solver`] trait with argmin's Moré–Thuente line search and
 //! the safeguards argmin's own `BFGS` lacks (it divides by yᵀs unconditionally): the update is
@@ -12,8 +12,10 @@
 //! difference in z, or exact (forward sensitivities) where the model allows. The inverse Hessian
 //! at the optimum warm-starts the next window's BFGS together with the estimate itself, so a fit
 //! on a window that moved by one sample usually takes a handful of iterations. After a long step
-//! the inverse Fisher information at the new point replaces the BFGS matrix, and the difference
-//! Hessian made for the standard errors also gives a last Newton step from the BFGS point.
+//! the inverse Fisher information at the new point replaces the BFGS matrix. The information
+//! matrix made for the standard errors at the optimum (the Fisher information of the last
+//! sensitivity pass by default, else the difference Hessian) also gives a last scoring (Newton)
+//! step from the BFGS point.
 
 use std::cell::{Cell, RefCell};
 use std::time::Instant;
@@ -431,14 +433,15 @@ const LONG_STEP_Z: f64 = 0.1;
 /// overshoots σ̂ by a factor e, and BFGS crept back over ten iterations).
 const CAPPED_C2: f64 = 0.1;
 
-/// With an exact gradient, BFGS hands over to the Newton finish once its next quasi-Newton step
+/// With an exact gradient, BFGS hands over to the finishing step once its next quasi-Newton step
 /// is shorter than this in every z coordinate (and the step just taken was local, at most
-/// [`LOCAL_STEP_Z`]): from there one Newton step with the difference Hessian lands within
-/// 3e-7 relative of the optimum (worst over the sliding runs of cases a and b; 2e-8 with
-/// 1e-5 here), where BFGS spent one more filter pass per fit (a sixth of a warm fit's passes)
-/// polishing the stiff coordinate (the joint's θ, curvature ≈ 5·10⁴ in z) below the gradient
-/// tolerance.
-const FINISH_STEP_Z: f64 = 1e-4;
+/// [`LOCAL_STEP_Z`]). From there the scoring step with the Fisher information (the default)
+/// lands within 1.7e-4 standard errors of the Newton-finished optimum (worst window of the
+/// sliding runs of cases a and b; 6e-5 with 1e-4 here, 1.4e-2 with 1e-3, where the θ of case b
+/// jumps), and the Newton step with the difference Hessian (`information: observed`) within
+/// 3e-7 relative. Each tenfold looser threshold saves BFGS about one filter pass in twelve warm
+/// fits, spent polishing the stiff coordinate (the joint's θ, curvature ≈ 5·10⁴ in z).
+const FINISH_STEP_Z: f64 = 3e-4;
 
 /// The largest previous step after which a short predicted step is trusted (see
 /// [`FINISH_STEP_Z`]): the iterates are then in the quadratic regime.
@@ -638,12 +641,14 @@ fn d2p_dz2(d: &Domain, z: f64) -> f64 {
 /// Longest Newton step the finish takes (in z): a converged BFGS point is far closer than this.
 const NEWTON_FINISH_MAX: f64 = 1e-3;
 
-/// The Newton step from a converged BFGS point with the difference Hessian computed there for
-/// the standard errors anyway, no further filter pass: (z − H⁻¹ g, NLL − ½ gᵀ H⁻¹ g). BFGS stops
-/// with its predicted step below [`FINISH_STEP_Z`] (or where the NLL's rounding hides further
-/// decrease); the Newton step, made from the exact gradient, lands within 3e-7 relative of the
-/// optimum, so the estimate depends on the optimiser's path only below that. `None` when H is
-/// not positive definite or the step is longer than [`NEWTON_FINISH_MAX`].
+/// The last step from a converged BFGS point with the information matrix computed there for the
+/// standard errors anyway, no further filter pass: (z − H⁻¹ g, NLL − ½ gᵀ H⁻¹ g), a Newton step
+/// with the difference Hessian or a scoring step with the Fisher information. BFGS stops with its
+/// predicted step below [`FINISH_STEP_Z`] (or where the NLL's rounding hides further decrease);
+/// this step, made from the exact gradient, lands close enough to the optimum (see
+/// [`FINISH_STEP_Z`]) that the estimate depends on the optimiser's path only far below its
+/// standard error. `None` when H is not positive definite or the step is longer than
+/// [`NEWTON_FINISH_MAX`].
 fn newton_finish(z: &[f64], f: f64, hz: &DMatrix<f64>, gz: &[f64]) -> Option<(Vec<f64>, f64)> {
     let step = hz
         .clone()
