@@ -21,7 +21,6 @@ use std::fmt;
 use std::str::FromStr;
 use std::sync::Arc;
 
-use indexmap::IndexMap;
 use nalgebra::DVector;
 
 use crate::adequacy::Adequacy;
@@ -38,8 +37,8 @@ use crate::pass::Observed;
 use crate::settings::EstimatorSettings;
 use crate::smoother;
 use crate::wire::{
-    AdequacySummary, BaselineStatus, Estimate, FaultSummary, FitInfo, NisSummary, Smoothed,
-    StateEstimate, WhitenessSummary, WindowInfo,
+    AdequacySummary, BaselineStatus, ByName, Estimate, FaultSummary, FitInfo, NisSummary, Rows,
+    Smoothed, StateEstimate, WhitenessSummary, WindowInfo,
 };
 
 /// Where the window filter's prior comes from (SPEC §3).
@@ -315,6 +314,10 @@ pub struct Estimator {
     /// The parameters' domains (the baseline's coordinates).
     domains: Vec<Domain>,
     evidence: EvidenceScratch,
+    /// The model's parameter names, shared by every estimate's `parameters` and `std`.
+    parameter_names: Arc<[String]>,
+    /// The model's output names, shared by every estimate's `adequacy.whiteness`.
+    output_names: Arc<[String]>,
 }
 
 /// The decision's reference.
@@ -387,6 +390,8 @@ impl Estimator {
             learnt_now: None,
             domains: model.parameters.iter().map(|p| p.domain).collect(),
             evidence: EvidenceScratch::default(),
+            parameter_names: model.parameters.iter().map(|p| p.name.clone()).collect(),
+            output_names: model.outputs.iter().cloned().collect(),
             model,
             cfg,
         }
@@ -688,21 +693,13 @@ impl Estimator {
         let in_segment = (self.seq - self.segment_start) as usize;
         let win_len = self.buffer.len().min(n_win).min(in_segment);
         let t_start = self.buffer[self.buffer.len() - win_len].t;
-        let names = self.model.parameter_names();
+        let names = &self.parameter_names;
         Ok(Estimate {
             stream: self.stream.clone(),
             t,
             seq,
-            parameters: names
-                .iter()
-                .zip(&self.p_hat)
-                .map(|(n, v)| (n.to_string(), *v))
-                .collect::<IndexMap<_, _>>(),
-            std: names
-                .iter()
-                .zip(&self.std)
-                .map(|(n, v)| (n.to_string(), *v))
-                .collect(),
+            parameters: ByName::new(names.clone(), self.p_hat.clone()),
+            std: ByName::new(names.clone(), self.std.clone()),
             fault: FaultSummary {
                 active: self.fault.active,
                 since: self.fault.since,
@@ -710,14 +707,14 @@ impl Estimator {
                     .iter()
                     .zip(&self.fault.deviating)
                     .filter(|(_, d)| **d)
-                    .map(|(n, _)| n.to_string())
+                    .map(|(n, _)| n.clone())
                     .collect(),
                 kind: self.fault.kind,
                 onset: self.fault.onset.map(|(t, _)| t),
                 onset_interval: self.fault.onset.map(|(_, i)| i),
             },
             state: StateEstimate {
-                x: state.x.iter().copied().collect(),
+                x: state.x.as_slice().to_vec(),
                 var: state.variances(),
             },
             smoothed: if self.cfg.smooth { smoothed } else { None },
@@ -1135,7 +1132,7 @@ impl Estimator {
         let last = self.trace.filtered.last()?.clone();
         let smoothed = self.cfg.smooth.then(|| Smoothed {
             t: w.t[w.nll_from..].to_vec(),
-            x: smoother::rts_means(&self.trace, w.nll_from),
+            x: Rows::new(self.model.n(), smoother::rts_means(&self.trace, w.nll_from)),
         });
         Some((last, smoothed))
     }
@@ -1150,22 +1147,17 @@ impl Estimator {
                 dof: a.nis.dof,
                 p_value: a.nis.p_value,
             },
-            whiteness: self
-                .model
-                .outputs
-                .iter()
-                .zip(&a.whiteness)
-                .map(|(name, w)| {
-                    (
-                        name.clone(),
-                        WhitenessSummary {
-                            statistic: w.statistic,
-                            lags: w.dof,
-                            p_value: w.p_value,
-                        },
-                    )
-                })
-                .collect(),
+            whiteness: ByName::new(
+                self.output_names.clone(),
+                a.whiteness
+                    .iter()
+                    .map(|w| WhitenessSummary {
+                        statistic: w.statistic,
+                        lags: w.dof,
+                        p_value: w.p_value,
+                    })
+                    .collect(),
+            ),
         }
     }
 

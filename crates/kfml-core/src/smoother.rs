@@ -28,20 +28,22 @@ pub fn rts(trace: &Trace, from: usize) -> Vec<Gaussian> {
     out
 }
 
-/// The smoothed means alone of the trace's samples `from..`: the mean recursion needs the
-/// gains but not the smoothed covariances, so these are skipped; the means are those of
-/// [`rts`], bit for bit. What an estimate publishes (`smoothed.x`).
+/// The smoothed means alone of the trace's samples `from..`, in one flat buffer (sample after
+/// sample, n numbers each): the mean recursion needs the gains but not the smoothed
+/// covariances, so these are skipped; the means are those of [`rts`], bit for bit. What an
+/// estimate publishes (`smoothed.x`, [`crate::wire::Rows`] of n).
 // Out of line so that a profile attributes the step's parts (scripts/callgrind-parts.py).
 #[inline(never)]
-pub fn rts_means(trace: &Trace, from: usize) -> Vec<Vec<f64>> {
-    let mut out: Vec<Vec<f64>> = trace
-        .filtered
-        .get(from..)
-        .unwrap_or_default()
-        .iter()
-        .map(|g| g.x.iter().copied().collect())
-        .collect();
-    backward(trace, from, false, &mut |i, x, _| out[i].copy_from_slice(x));
+pub fn rts_means(trace: &Trace, from: usize) -> Vec<f64> {
+    let filtered = trace.filtered.get(from..).unwrap_or_default();
+    let n = filtered.first().map_or(0, |g| g.x.len());
+    let mut out = Vec::with_capacity(filtered.len() * n);
+    for g in filtered {
+        out.extend_from_slice(g.x.as_slice());
+    }
+    backward(trace, from, false, &mut |i, x, _| {
+        out[i * n..(i + 1) * n].copy_from_slice(x)
+    });
     out
 }
 
@@ -175,9 +177,9 @@ mod tests {
         for from in [0, 30, 59] {
             let full = rts(&trace, from);
             let means = rts_means(&trace, from);
-            assert_eq!(means.len(), 60 - from);
-            for (g, m) in full.iter().zip(&means) {
-                assert_eq!(g.x.as_slice(), m.as_slice());
+            assert_eq!(means.len(), (60 - from) * 4);
+            for (g, m) in full.iter().zip(means.chunks_exact(4)) {
+                assert_eq!(g.x.as_slice(), m);
             }
         }
         assert!(rts_means(&trace, 60).is_empty());
