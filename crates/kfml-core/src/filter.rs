@@ -40,7 +40,7 @@ impl Gaussian {
 
     /// The marginal variances (diagonal of P).
     pub fn variances(&self) -> Vec<f64> {
-        self.p.diagonal().iter().copied().collect()
+        (0..self.p.nrows()).map(|i| self.p[(i, i)]).collect()
     }
 }
 
