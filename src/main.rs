@@ -256,7 +256,10 @@ fn fit(
         None => Box::new(std::io::sink()),
     };
     let stdout = std::io::stdout();
-    let mut out = JsonLines::new(std::io::BufWriter::new(stdout.lock()), fault_out);
+    // Stdout's own line buffer scans each chunk handed to it for its last newline: a buffer of
+    // many estimates (≈ 3.3 kB each) hands it few chunks.
+    let estimates = std::io::BufWriter::with_capacity(64 * 1024, stdout.lock());
+    let mut out = JsonLines::new(estimates, fault_out);
     for k in 0..data.len() {
         let o = monitor
             .step_data(data, k)
