@@ -25,7 +25,11 @@
 //! 20 ms. Latency is sampled on the streams `robot-1…` (`robot-1$*`): from the receipt of the
 //! measurement to the receipt of its estimate, both seen by this process, in the steady state
 //! (t ≥ 3.5 s: after the streams' creation and their first, cold fits). Prints the daemon's
-//! CPU share and peak RSS (VmHWM) and the publisher's CPU share.
+//! CPU share and peak RSS (VmHWM) and the publisher's CPU share, the change-point searches the
+//! daemon deferred, and how long after case a's fault the sampled streams named θ and σ.
+//!
+//! `KFML_E2E_DAEMON_ARGS` adds flags to every daemon started (to compare settings, e.g.
+//! `KFML_E2E_DAEMON_ARGS="--search-defer-ms 20"`).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -74,6 +78,12 @@ fn spawn_daemon(port: u16, max_streams: usize) -> Child {
         ])
         .args(["--max-streams", &max_streams.to_string()])
         .args(cpu_latency_args())
+        // Extra daemon flags to compare settings (`KFML_E2E_DAEMON_ARGS="--search-defer-ms 20"`).
+        .args(
+            std::env::var("KFML_E2E_DAEMON_ARGS")
+                .unwrap_or_default()
+                .split_whitespace(),
+        )
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
@@ -120,6 +130,15 @@ fn summary(name: &str, mut v: Vec<f64>) -> String {
 }
 
 /// Case a with the duration set to `seconds`, written next to the target dir.
+/// The time of the first fault of a scenario file.
+fn scenario_fault_time(path: &Path) -> f64 {
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    v["faults"][0]["t"]
+        .as_f64()
+        .expect("the scenario has a fault")
+}
+
 fn scenario_file(seconds: f64) -> PathBuf {
     let text = std::fs::read_to_string(repo("config/scenarios/case-a.json")).unwrap();
     let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
@@ -139,6 +158,15 @@ struct EstimateHead {
     t: f64,
     seq: u64,
     fit: Option<FitHead>,
+    #[serde(default)]
+    fault: Option<FaultHead>,
+}
+
+/// The named parameters of an estimate's fault part.
+#[derive(serde::Deserialize, Default)]
+struct FaultHead {
+    #[serde(default)]
+    parameters: Vec<String>,
 }
 
 #[derive(serde::Deserialize)]
@@ -326,6 +354,12 @@ struct Round {
     daemon_cpu: f64,
     publisher_cpu: f64,
     rss_mb: f64,
+    /// Alarm windows whose change-point search the daemon deferred (all streams).
+    deferred_searches: u64,
+    /// Seconds from the fault to the first estimate naming every changed parameter, over the
+    /// sampled streams (sorted); streams that never named them are `missed`.
+    naming_delays: Vec<f64>,
+    missed: usize,
 }
 
 impl Round {
@@ -365,11 +399,21 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
         .await
         .unwrap();
     let e2 = est.clone();
+    // The first t at which each sampled stream's estimate named both of case a's changed
+    // parameters (θ and σ change at the scenario's fault time).
+    let named: Arc<Mutex<HashMap<String, f64>>> = Arc::default();
+    let n2 = named.clone();
     let _sube = session
         .declare_subscriber("kfml/robot-1$*/estimate")
         .callback(move |s| {
             let now = Instant::now();
             if let Ok(e) = serde_json::from_slice::<EstimateHead>(&s.payload().to_bytes()) {
+                let names = e.fault.as_ref().map(|f| &f.parameters);
+                if names.is_some_and(|n| {
+                    n.iter().any(|p| p == "theta") && n.iter().any(|p| p == "sigma")
+                }) {
+                    n2.lock().unwrap().entry(e.stream.clone()).or_insert(e.t);
+                }
                 e2.lock().unwrap().insert((e.stream, e.t.to_bits()), now);
             }
         })
@@ -414,7 +458,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
     let wall = started.elapsed().as_secs_f64();
     let daemon_cpu = (cpu_seconds(daemon.id()) - cpu0) / wall;
     let rss_mb = peak_rss_mb(daemon.id());
-    let (mut accepted, mut estimates, mut skipped) = (0, 0, 0);
+    let (mut accepted, mut estimates, mut skipped, mut deferred) = (0, 0, 0, 0);
     let replies = session
         .get("kfml/*/status")
         .timeout(Duration::from_secs(10))
@@ -428,6 +472,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
             accepted += c["accepted"].as_u64().unwrap_or(0);
             estimates += c["estimates"].as_u64().unwrap_or(0);
             skipped += c["skipped_fits"].as_u64().unwrap_or(0);
+            deferred += c["deferred_searches"].as_u64().unwrap_or(0);
             streams_seen += 1;
         }
     }
@@ -478,8 +523,20 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
     }
     let _ = daemon.kill();
     let _ = daemon.wait();
+    let fault_t = scenario_fault_time(scen);
+    let sampled: std::collections::BTreeSet<&String> = meas.keys().map(|(s, _)| s).collect();
+    let named = named.lock().unwrap();
+    let mut naming_delays: Vec<f64> = sampled
+        .iter()
+        .filter_map(|s| named.get(*s).map(|t| t - fault_t))
+        .collect();
+    naming_delays.sort_by(f64::total_cmp);
+    let missed = sampled.len() - naming_delays.len();
     Round {
         streams: k,
+        deferred_searches: deferred,
+        naming_delays,
+        missed,
         published,
         accepted,
         estimates,
@@ -530,6 +587,15 @@ async fn capacity(ks: &[usize], seconds: f64, stagger: bool) {
             r.publisher_cpu * 100.0,
             r.rss_mb,
             if r.held() { "yes" } else { "no" }
+        );
+        let d = &r.naming_delays;
+        println!(
+            "  K = {k}: searches deferred {}; θ and σ named on the sampled streams {:.1} s median, {:.1} s max after the fault ({} of {} never)",
+            r.deferred_searches,
+            quantile(d, 0.5),
+            d.last().copied().unwrap_or(f64::NAN),
+            r.missed,
+            d.len() + r.missed
         );
         if !r.held() {
             break;

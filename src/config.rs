@@ -21,6 +21,8 @@
 //! - `catch_up_ms` — when a stream's fits fall behind, a queued measurement that has waited
 //!   less than this is still fitted; older ones are stepped without a fit when newer ones wait
 //!   (the newest window wins) (default 200: bursts are absorbed, latency under overload stays bounded by it);
+//! - `search_defer_ms` — a measurement that has waited this long when its alarm window comes
+//!   up defers the change-point search to a later alarm window (default 20);
 //! - `drain_timeout_ms` — at shutdown, how long queued and in-flight fits may take to finish
 //!   and publish; what is left then is dropped and counted (default 1000, so that `kfml serve`
 //!   exits within 2 s of SIGTERM);
@@ -68,6 +70,8 @@ pub const DEFAULT_MAX_PAYLOAD_BYTES: usize = 64 * 1024;
 pub const DEFAULT_MAX_QUEUE: usize = 100_000;
 /// Default `catch_up_ms`.
 pub const DEFAULT_CATCH_UP_MS: u64 = 200;
+/// Default `search_defer_ms`: a tenth of the default `catch_up_ms`.
+pub const DEFAULT_SEARCH_DEFER_MS: u64 = 20;
 /// Default `drain_timeout_ms`.
 pub const DEFAULT_DRAIN_TIMEOUT_MS: u64 = 1000;
 /// Default `idle_timeout_ms` (10 minutes).
@@ -122,6 +126,8 @@ pub struct ConfigFile {
     pub workers: Option<usize>,
     /// How long a queued measurement may wait and still be fitted, ms.
     pub catch_up_ms: Option<u64>,
+    /// How long a queued measurement may wait and still run its change-point search, ms.
+    pub search_defer_ms: Option<u64>,
     /// Time allowed at shutdown for in-flight fits, ms.
     pub drain_timeout_ms: Option<u64>,
     /// Idle time after which a stream is evicted, ms (0 = never).
@@ -192,6 +198,11 @@ pub struct ServeArgs {
     /// fall behind; older ones are not (the newest window wins).
     #[arg(long)]
     pub catch_up_ms: Option<u64>,
+    /// A measurement that has waited this long (ms) when its alarm window comes up defers the
+    /// change-point search to a later alarm window (a fleet faulting at once sheds searches
+    /// before latency).
+    #[arg(long)]
+    pub search_defer_ms: Option<u64>,
     /// At shutdown, how long (ms) queued and in-flight fits may take; the rest is dropped.
     #[arg(long)]
     pub drain_timeout_ms: Option<u64>,
@@ -263,6 +274,8 @@ pub struct ServeConfig {
     pub workers: usize,
     /// How long a queued measurement may wait and still be fitted.
     pub catch_up: Duration,
+    /// How long a queued measurement may wait and still run its change-point search.
+    pub search_defer: Duration,
     /// Time allowed at shutdown for in-flight fits.
     pub drain_timeout: Duration,
     /// Idle time after which a stream is evicted (None = never).
@@ -298,6 +311,7 @@ impl ServeConfig {
             max_queue: DEFAULT_MAX_QUEUE,
             workers: cores(),
             catch_up: Duration::from_millis(DEFAULT_CATCH_UP_MS),
+            search_defer: Duration::from_millis(DEFAULT_SEARCH_DEFER_MS),
             drain_timeout: Duration::from_millis(DEFAULT_DRAIN_TIMEOUT_MS),
             idle_timeout: Some(Duration::from_millis(DEFAULT_IDLE_TIMEOUT_MS)),
             on_time_reset: OnTimeReset::default(),
@@ -366,6 +380,9 @@ impl ServeConfig {
         }
         if let Some(v) = args.catch_up_ms.or(file.catch_up_ms) {
             c.catch_up = Duration::from_millis(v);
+        }
+        if let Some(v) = args.search_defer_ms.or(file.search_defer_ms) {
+            c.search_defer = Duration::from_millis(v);
         }
         if let Some(v) = args.drain_timeout_ms.or(file.drain_timeout_ms) {
             c.drain_timeout = Duration::from_millis(v);

@@ -332,6 +332,7 @@ impl Receiver {
             id,
             self.new_estimator(id),
             self.config.catch_up,
+            self.config.search_defer,
             self.baselines.clone(),
         ));
         let pairing = self.new_pairing();

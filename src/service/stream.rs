@@ -237,6 +237,8 @@ pub(crate) struct StreamShared {
     pub name: String,
     /// How long a queued measurement may wait and still be fitted.
     pub catch_up: Duration,
+    /// A measurement that has waited this long defers its alarm window's change-point search.
+    pub search_defer: Duration,
     pub model: Arc<Model>,
     pub window: usize,
     pub work: Mutex<WorkQueue>,
@@ -252,11 +254,13 @@ impl StreamShared {
         name: &str,
         estimator: Estimator,
         catch_up: Duration,
+        search_defer: Duration,
         baselines: Arc<BaselineStore>,
     ) -> StreamShared {
         StreamShared {
             name: name.to_string(),
             catch_up,
+            search_defer,
             model: estimator.model().clone(),
             window: estimator.config().window,
             work: Mutex::new(WorkQueue::default()),
@@ -351,12 +355,12 @@ impl StreamShared {
             done += 1;
             let waited = queued.elapsed();
             let fit = Some(i) == newest || waited < self.catch_up;
-            // Behind by more than a tenth of `catch_up`: the change-point search waits for a
-            // later alarm window (a fleet faulting at once sheds searches before fits).
+            // Behind by `search_defer`: the change-point search waits for a later alarm window
+            // (a fleet faulting at once sheds searches before fits, and before latency).
             engine
                 .monitor
                 .estimator_mut()
-                .defer_search(waited >= self.catch_up / 10);
+                .defer_search(waited >= self.search_defer);
             let failed_before = engine.monitor.estimator().failed_fits();
             let deferred_before = engine.monitor.estimator().deferred_searches();
             let resets_before = engine.monitor.estimator().window_resets();
