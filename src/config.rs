@@ -539,6 +539,17 @@ mod tests {
     }
 
     #[test]
+    fn search_defer_from_the_default_and_the_flag() {
+        let cfg = repo("config/kfml.json");
+        let c = ServeConfig::from_args(&args(&["-c", &cfg])).unwrap();
+        assert_eq!(c.search_defer, Duration::from_millis(20));
+        let c = ServeConfig::from_args(&args(&["-c", &cfg, "--search-defer-ms", "5"])).unwrap();
+        assert_eq!(c.search_defer, Duration::from_millis(5));
+        let file = ConfigFile::from_json(r#"{"search_defer_ms": 7}"#, "kfml.json").unwrap();
+        assert_eq!(file.search_defer_ms, Some(7));
+    }
+
+    #[test]
     fn cpu_latency_from_the_file_and_the_flag() {
         let cfg = repo("config/kfml.json");
         let c = ServeConfig::from_args(&args(&["-c", &cfg])).unwrap();
