@@ -105,6 +105,12 @@ pub struct EstimatorConfig {
     pub reference: Option<Arc<Baseline>>,
 }
 
+/// Alarm windows in a row whose change-point search may be deferred
+/// ([`Estimator::defer_search`]): 0.5 s at 10 Hz, so that a daemon that stays behind still names
+/// a fault within about that much more than an idle one (under a fleet-wide fault the searches
+/// of streams deferred for long had never run 5 s after it).
+pub const MAX_DEFERRED_WINDOWS: usize = 5;
+
 /// Default [`EstimatorConfig::max_gap`]: 50 median sampling intervals (5 s at dt = 0.1 s).
 pub const DEFAULT_MAX_GAP: f64 = 50.0;
 
@@ -302,6 +308,8 @@ pub struct Estimator {
     search_deferred: bool,
     /// Alarm windows whose search was deferred.
     deferred_searches: u64,
+    /// Alarm windows deferred in a row since the last search ran ([`MAX_DEFERRED_WINDOWS`]).
+    deferred_in_a_row: usize,
     /// Whether the last change-point search explains its window (decisive, and its split fit
     /// adequate): an inadequate window is then a parameter fault, not a mismatch.
     change_explains: bool,
@@ -384,6 +392,7 @@ impl Estimator {
             searched: false,
             search_deferred: false,
             deferred_searches: 0,
+            deferred_in_a_row: 0,
             change_explains: false,
             fitted: false,
             baseline: BaselineState::Nominal,
@@ -810,7 +819,9 @@ impl Estimator {
     /// deferred, an alarm window keeps the last search's named set and onset (a fault just
     /// raised is active with nothing named yet) and the search runs on the first alarm window
     /// after. A daemon that has fallen behind defers searches, so that a fleet faulting in the
-    /// same second sheds searches before it sheds fits.
+    /// same second sheds searches before it sheds fits. At most [`MAX_DEFERRED_WINDOWS`] alarm
+    /// windows in a row are passed over: then the search runs anyway, so that a fault is named
+    /// within a bounded time however long the daemon stays behind.
     pub fn defer_search(&mut self, defer: bool) {
         self.search_deferred = defer;
     }
@@ -859,11 +870,13 @@ impl Estimator {
         let (before, before_std) = pre_change(&self.history, self.p_hat.len(), self.cfg.window)
             .unwrap_or_else(|| (self.model.nominal(), vec![f64::NAN; self.p_hat.len()]));
         let w = &self.window;
-        if self.search_deferred {
+        if self.search_deferred && self.deferred_in_a_row < MAX_DEFERRED_WINDOWS {
             // Deferred (the daemon is behind): the last result stands, and the search runs on a
             // later alarm window, as if this one had not been an alarm window for it.
             self.deferred_searches += 1;
+            self.deferred_in_a_row += 1;
         } else if let Some(prior) = w.prior.as_ref() {
+            self.deferred_in_a_row = 0;
             // A search the filter cannot run keeps the last result.
             self.searched = iso
                 .on_alarm(
@@ -1608,31 +1621,39 @@ mod tests {
     }
 
     #[test]
-    fn deferred_searches_wait_for_a_later_alarm_window() {
-        // Case a (θ and σ change at 10 s): the searches of the first alarm windows deferred,
-        // then resumed. Meanwhile the fault is active with nothing named; afterwards the
-        // searches name what the undeferred run names.
+    fn deferred_searches_wait_for_a_later_alarm_window_but_not_for_ever() {
+        // Case a (θ and σ change at 10 s), the searches deferred on every alarm window, as by a
+        // daemon that stays behind: at most MAX_DEFERRED_WINDOWS in a row are passed over
+        // (meanwhile the fault is active with nothing named), then a search runs; the faults are
+        // named as in the undeferred run.
         let data = case_data("a");
         let model = Arc::new(robot());
         let cfg = EstimatorConfig::default();
         let plain = run(&data, cfg.clone());
         let mut est = Estimator::new("test", model, cfg);
-        let mut alarms_deferred = 0;
+        let (mut in_a_row, mut longest, mut searches) = (0, 0, 0);
         let mut last = None;
         for k in 0..data.len() {
-            let alarmed = est.fault().active;
-            // Defer over the first 8 windows that follow an active decision.
-            est.defer_search(alarmed && alarms_deferred < 8);
+            est.defer_search(true);
+            let deferred_before = est.deferred_searches();
             let e = est.step_data(&data, k, true).unwrap();
-            if alarmed && alarms_deferred < 8 {
-                alarms_deferred += 1;
-                if e.fault.active {
-                    assert!(!est.searched(), "k = {k}");
-                }
+            if est.deferred_searches() > deferred_before {
+                in_a_row += 1;
+                longest = longest.max(in_a_row);
+                assert!(!est.searched(), "k = {k}");
+            } else if e.fault.active {
+                // An alarm window on which the search was not deferred: the isolator's turn.
+                in_a_row = 0;
+                searches += usize::from(est.searched());
             }
             last = Some(e);
         }
-        assert!(est.deferred_searches() >= 1 && est.deferred_searches() <= 8);
+        assert!(searches >= 2, "{searches} searches");
+        assert_eq!(
+            longest, MAX_DEFERRED_WINDOWS,
+            "alarm windows deferred in a row"
+        );
+        assert!(est.deferred_searches() >= MAX_DEFERRED_WINDOWS as u64);
         let (last, plain_last) = (last.unwrap(), plain.last().unwrap());
         assert!(last.fault.active);
         assert_eq!(last.fault.parameters, plain_last.fault.parameters);
