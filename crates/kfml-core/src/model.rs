@@ -782,9 +782,12 @@ impl Ctx<'_> {
                     depends |= idx >= self.symbols.n_constants;
                     symbols.push(idx);
                 }
-                if symbols.is_empty() {
-                    // A constant expression such as "1e-6" or "2*PI": evaluate once.
-                    let x = expr.eval(&[]).unwrap_or(f64::NAN);
+                if !depends {
+                    // An expression of the model's constants alone ("1e-6", "c/(N^2*Im)"): the
+                    // same value at every parameter point, so it is evaluated once here instead
+                    // of in every filter pass.
+                    let vals: Vec<f64> = symbols.iter().map(|&i| self.symbols.values[i]).collect();
+                    let x = expr.eval(&vals).unwrap_or(f64::NAN);
                     return Ok((Entry::Const(x), false));
                 }
                 Ok((
@@ -838,6 +841,13 @@ impl Ctx<'_> {
                                 Some(dsyms) if dsyms.is_empty() => {
                                     Entry::Const(dexpr.eval(&[]).unwrap_or(f64::NAN))
                                 }
+                                // A derivative of the constants alone (∂(θ kt/(N Im))/∂θ): a
+                                // constant entry, evaluated once. exmex keeps every variable of
+                                // the entry in the derivative's list, so the variables it uses
+                                // are those of its text parsed again.
+                                Some(_) if self.constants_only(&dexpr).is_some() => {
+                                    Entry::Const(self.constants_only(&dexpr).unwrap_or(f64::NAN))
+                                }
                                 Some(dsyms) => Entry::Expr {
                                     expr: Box::new(dexpr),
                                     symbols: dsyms,
@@ -853,6 +863,20 @@ impl Ctx<'_> {
             out.push(row);
         }
         Ok(Some(out))
+    }
+
+    /// The value of `expr` when the variables its text uses are all constants of the model.
+    fn constants_only(&self, expr: &Expr) -> Option<f64> {
+        let again = Expr::parse(expr.unparse()).ok()?;
+        let vals: Option<Vec<f64>> = again
+            .var_names()
+            .iter()
+            .map(|n| {
+                let i = self.symbols.index(n)?;
+                (i < self.symbols.n_constants).then(|| self.symbols.values[i])
+            })
+            .collect();
+        again.eval(&vals?).ok()
     }
 
     fn matrix(
@@ -1230,5 +1254,28 @@ mod tests {
         assert!((s.a[(0, 0)] + 6.0).abs() < 1e-15, "{}", s.a);
         assert_eq!(s.g[(0, 0)], 0.25);
         assert_eq!(s.r[(0, 0)], 1e-6);
+    }
+
+    #[test]
+    fn expressions_of_constants_alone_are_evaluated_at_load() {
+        let m = load(ROBOT).unwrap();
+        let (n, im, kt) = (260.6_f64, 0.0011, 0.6);
+        // A[2][3] = "c/(N^2*Im)" names no parameter: a constant entry with its value.
+        match &m.a.entries[6] {
+            Entry::Const(v) => assert!((v / (130000.0 / (n * n * im)) - 1.0).abs() < 1e-15),
+            other => panic!("A[2][3] is {other:?}"),
+        }
+        // B[2] = "theta*kt/(N*Im)" depends on θ; its derivative kt/(N Im) is a constant.
+        assert!(matches!(m.b.entries[1], Entry::Expr { .. }));
+        match &m.b.derivs[0][1] {
+            Entry::Const(v) => assert!((v / (kt / (n * im)) - 1.0).abs() < 1e-15),
+            other => panic!("dB[2]/dθ is {other:?}"),
+        }
+        let d = m.derivatives(&[1.0, 1.0], 0).b;
+        assert!((d[(1, 0)] / (kt / (n * im)) - 1.0).abs() < 1e-15);
+        // The matrices at a point are unchanged by folding: B at θ = 2 is twice B at θ = 1.
+        let b1 = m.matrices(&[1.0, 1.0]).b;
+        let b2 = m.matrices(&[2.0, 1.0]).b;
+        assert!((b2[(1, 0)] - 2.0 * b1[(1, 0)]).abs() < 1e-12 * b1[(1, 0)].abs());
     }
 }
