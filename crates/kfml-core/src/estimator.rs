@@ -697,8 +697,11 @@ impl Estimator {
         }
 
         self.record_estimate();
-        let running = self.advance_running_filter();
-        let (state, smoothed) = window_state.unwrap_or((running, None));
+        self.advance_running_filter();
+        let (state, smoothed) = window_state.unwrap_or_else(|| {
+            let running = &self.buffer[self.buffer.len() - 1].filtered;
+            (running.clone(), None)
+        });
         let in_segment = (self.seq - self.segment_start) as usize;
         let win_len = self.buffer.len().min(n_win).min(in_segment);
         let t_start = self.buffer[self.buffer.len() - win_len].t;
@@ -1174,10 +1177,11 @@ impl Estimator {
         }
     }
 
-    /// Advances the running filter to the newest sample with p̂ and stores its estimate there.
+    /// Advances the running filter to the newest sample with p̂ and stores its estimate there
+    /// (in the newest buffer slot's `filtered`).
     // Out of line so that a profile attributes the step's parts (scripts/callgrind-parts.py).
     #[inline(never)]
-    fn advance_running_filter(&mut self) -> Gaussian {
+    fn advance_running_filter(&mut self) {
         let len = self.buffer.len();
         let rf = &mut self.running;
         self.model
@@ -1213,16 +1217,14 @@ impl Estimator {
             self.segment_prior = Some(state.clone());
         }
         let newest = &self.buffer[len - 1];
-        let predicted = state.clone();
+        // A failed update leaves the state as it was (the failure comes before the correction):
+        // the prediction is kept, as a measurement the filter cannot use must not stop the stream.
         if filter::update(&mut state, &rf.sys, &newest.y, &newest.u).is_err() {
-            // Keep the prediction: a measurement the filter cannot use must not stop the stream.
-            state = predicted;
             self.update_failures += 1;
         } else {
             self.update_failures = 0;
         }
-        self.buffer[len - 1].filtered = state.clone();
-        state
+        self.buffer[len - 1].filtered = state;
     }
 }
 
