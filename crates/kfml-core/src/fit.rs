@@ -661,27 +661,27 @@ fn newton_finish(z: &[f64], f: f64, hz: &DMatrix<f64>, gz: &[f64]) -> Option<(Ve
     Some((z1, f - 0.5 * dot(gz, step.as_slice())))
 }
 
-/// Standard errors and the inverse z-Hessian from the z-Hessian `hz` and z-gradient `gz` at p̂.
+/// Standard errors and the inverse z-information from the information matrix in z at p̂, `hz`.
+/// With `gz` (the z-gradient) `hz` is the NLL's Hessian: NLL(z) = f(p(z)) gives H_z = J H_p J +
+/// diag(p''(z) ∂f/∂p), so H_p follows from H_z. Without it `hz` is the Fisher information
+/// J F_p J, which has no curvature term of the transform. The standard errors are
+/// √diag(H_p⁻¹).
 fn uncertainty(
     domains: &[Domain],
     z: &[f64],
     hz: &DMatrix<f64>,
-    gz: &[f64],
+    gz: Option<&[f64]>,
 ) -> (Vec<Option<f64>>, Option<Vec<Vec<f64>>>) {
     let k = z.len();
     let jac: Vec<f64> = domains.iter().zip(z).map(|(d, &z)| d.dp_dz(z)).collect();
-    // NLL(z) = f(p(z)): H_z = J H_p J + diag(p''(z) ∂f/∂p), so H_p follows from H_z.
-    let mut hp = DMatrix::zeros(k, k);
-    for i in 0..k {
-        for j in 0..k {
-            let mut v = hz[(i, j)];
-            if i == j {
-                v -= d2p_dz2(&domains[i], z[i]) * gz[i] / jac[i];
-            }
-            hp[(i, j)] = v / (jac[i] * jac[j]);
+    let hp = DMatrix::from_fn(k, k, |i, j| {
+        let mut v = hz[(i, j)];
+        if let (true, Some(gz)) = (i == j, gz) {
+            v -= d2p_dz2(&domains[i], z[i]) * gz[i] / jac[i];
         }
-    }
-    let std = match hp.clone().cholesky() {
+        v / (jac[i] * jac[j])
+    });
+    let std = match hp.cholesky() {
         Some(ch) => {
             let cov = ch.inverse();
             (0..k)
@@ -691,29 +691,6 @@ fn uncertainty(
         None => vec![None; k],
     };
     (std, spd_inverse_rows(hz))
-}
-
-/// Standard errors and the inverse z-information from the Fisher information in z, `fz` =
-/// J F_p J at p̂: the standard errors are √diag(F_p⁻¹) (no curvature term of the transform, as
-/// the expected information has none).
-fn fisher_uncertainty(
-    domains: &[Domain],
-    z: &[f64],
-    fz: &DMatrix<f64>,
-) -> (Vec<Option<f64>>, Option<Vec<Vec<f64>>>) {
-    let k = z.len();
-    let jac: Vec<f64> = domains.iter().zip(z).map(|(d, &z)| d.dp_dz(z)).collect();
-    let fp = DMatrix::from_fn(k, k, |i, j| fz[(i, j)] / (jac[i] * jac[j]));
-    let std = match fp.cholesky() {
-        Some(ch) => {
-            let cov = ch.inverse();
-            (0..k)
-                .map(|i| Some(cov[(i, i)].sqrt()).filter(|s| s.is_finite()))
-                .collect()
-        }
-        None => vec![None; k],
-    };
-    (std, spd_inverse_rows(fz))
 }
 
 /// The inverse of a symmetric positive definite matrix as rows (the solver's inverse-Hessian
@@ -750,6 +727,7 @@ pub fn fit_window(
     let evaluations = Cell::new(0);
     let last = RefCell::new(None);
     let want_fisher = Cell::new(false);
+    let exact = WindowLikelihood::has_exact_gradient(model);
     let problem = Problem {
         model,
         lik: &lik,
@@ -758,11 +736,10 @@ pub fn fit_window(
         domains: &domains,
         fd_step: opts.fd_step,
         evaluations: &evaluations,
-        exact: WindowLikelihood::has_exact_gradient(model),
+        exact,
         last: &last,
         want_fisher: &want_fisher,
-        always_fisher: opts.information == Information::Fisher
-            && WindowLikelihood::has_exact_gradient(model),
+        always_fisher: opts.information == Information::Fisher && exact,
     };
     let fail = |problem: &Problem, error: FitError| FitResult {
         p: start.to_vec(),
@@ -850,11 +827,9 @@ pub fn fit_window(
     };
     let (std, inv_h) = match (gz, information) {
         (Ok(gz), Ok(hz)) => {
-            let out = if problem.always_fisher {
-                fisher_uncertainty(&domains, &z_hat, &hz)
-            } else {
-                uncertainty(&domains, &z_hat, &hz, &gz)
-            };
+            // The Fisher information has no curvature term: no gradient for it.
+            let curvature = (!problem.always_fisher).then_some(gz.as_slice());
+            let out = uncertainty(&domains, &z_hat, &hz, curvature);
             if converged {
                 if let Some((z, f)) = newton_finish(&z_hat, nll, &hz, &gz) {
                     (z_hat, nll) = (z, f);
@@ -882,6 +857,7 @@ pub fn fit_window(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::data::DataSet;
     use crate::testdata::{case_data, robot};
 
     /// Fits the first window of case a (N = 30) cold, from the model's prior and initial
@@ -893,12 +869,7 @@ mod tests {
         let data = case_data("a");
         let mut lik = WindowLikelihood::new(&model);
         let prior = WindowPrior::initial(&model);
-        let span = Span {
-            t: &data.t[..30],
-            u: &data.u[..30],
-            y: &data.y[..60],
-            nll_from: 0,
-        };
+        let span = first_window(&data);
         let fit = fit_window(
             &model,
             &mut lik,
@@ -910,6 +881,16 @@ mod tests {
         );
         assert!(fit.converged, "{fit:?}");
         check(&model, &mut lik, &prior, span, fit);
+    }
+
+    /// The first window of a data set of the robot joint, N = 30, no lead-in.
+    fn first_window(data: &DataSet) -> Span<'_> {
+        Span {
+            t: &data.t[..30],
+            u: &data.u[..30],
+            y: &data.y[..60],
+            nll_from: 0,
+        }
     }
 
     #[test]
@@ -980,7 +961,7 @@ mod tests {
         // f(p) = ½ (p−p*)ᵀ H (p−p*) with H = diag(4, 25) at p = p*: H_z = J H J.
         let j: Vec<f64> = domains.iter().zip(&z).map(|(d, &z)| d.dp_dz(z)).collect();
         let hz = DMatrix::from_row_slice(2, 2, &[4.0 * j[0] * j[0], 0.0, 0.0, 25.0 * j[1] * j[1]]);
-        let (std, inv) = uncertainty(&domains, &z, &hz, &[0.0, 0.0]);
+        let (std, inv) = uncertainty(&domains, &z, &hz, Some(&[0.0, 0.0]));
         assert!((std[0].unwrap() - 0.5).abs() < 1e-12 && (std[1].unwrap() - 0.2).abs() < 1e-12);
         assert!(inv.is_some());
     }
@@ -998,7 +979,7 @@ mod tests {
         let j: Vec<f64> = domains.iter().zip(&z).map(|(d, &z)| d.dp_dz(z)).collect();
         let fp = [[4.0, 3.0], [3.0, 25.0]];
         let fz = DMatrix::from_fn(2, 2, |a, b| j[a] * fp[a][b] * j[b]);
-        let (std, inv) = fisher_uncertainty(&domains, &z, &fz);
+        let (std, inv) = uncertainty(&domains, &z, &fz, None);
         // F_p⁻¹ = [25, −3; −3, 4] / 91.
         assert!(
             (std[0].unwrap() - (25.0_f64 / 91.0).sqrt()).abs() < 1e-12,
@@ -1019,12 +1000,7 @@ mod tests {
         let data = case_data("a");
         let mut lik = WindowLikelihood::new(&model);
         let prior = WindowPrior::initial(&model);
-        let span = Span {
-            t: &data.t[..30],
-            u: &data.u[..30],
-            y: &data.y[..60],
-            nll_from: 0,
-        };
+        let span = first_window(&data);
         let fit_with = |lik: &mut WindowLikelihood, information| {
             let opts = FitOptions {
                 information,
