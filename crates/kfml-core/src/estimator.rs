@@ -621,7 +621,7 @@ impl Estimator {
         self.fit_error = None;
         self.adequacy = None;
         let mut fit_info = None;
-        let mut window_state: Option<(Gaussian, Option<Smoothed>)> = None;
+        let mut window_state: Option<(StateEstimate, Option<Smoothed>)> = None;
         if full && fit {
             let mut result = self.fit();
             if result.converged {
@@ -700,7 +700,7 @@ impl Estimator {
         self.advance_running_filter();
         let (state, smoothed) = window_state.unwrap_or_else(|| {
             let running = &self.buffer[self.buffer.len() - 1].filtered;
-            (running.clone(), None)
+            (state_estimate(running), None)
         });
         let in_segment = (self.seq - self.segment_start) as usize;
         let win_len = self.buffer.len().min(n_win).min(in_segment);
@@ -725,10 +725,7 @@ impl Estimator {
                 onset: self.fault.onset.map(|(t, _)| t),
                 onset_interval: self.fault.onset.map(|(_, i)| i),
             },
-            state: StateEstimate {
-                x: state.x.as_slice().to_vec(),
-                var: state.variances(),
-            },
+            state,
             smoothed: if self.cfg.smooth { smoothed } else { None },
             fit: fit_info,
             window: WindowInfo {
@@ -1121,7 +1118,7 @@ impl Estimator {
     /// the adequacy tests of its standardised innovations go to `self.adequacy`.
     // Out of line so that a profile attributes the step's parts (scripts/callgrind-parts.py).
     #[inline(never)]
-    fn window_pass(&mut self) -> Option<(Gaussian, Option<Smoothed>)> {
+    fn window_pass(&mut self) -> Option<(StateEstimate, Option<Smoothed>)> {
         let w = &self.window;
         let innovations = &mut self.innovations;
         innovations.clear();
@@ -1145,7 +1142,7 @@ impl Estimator {
             self.model.r(),
             self.cfg.detect.alpha_model,
         );
-        let last = self.trace.filtered.last()?.clone();
+        let last = state_estimate(self.trace.filtered.last()?);
         let smoothed = self.cfg.smooth.then(|| Smoothed {
             t: w.t[w.nll_from..].to_vec(),
             x: Rows::new(self.model.n(), smoother::rts_means(&self.trace, w.nll_from)),
@@ -1225,6 +1222,14 @@ impl Estimator {
             self.update_failures = 0;
         }
         self.buffer[len - 1].filtered = state;
+    }
+}
+
+/// The wire form of a filtered state: its mean and marginal variances.
+fn state_estimate(g: &Gaussian) -> StateEstimate {
+    StateEstimate {
+        x: g.x.as_slice().to_vec(),
+        var: g.variances(),
     }
 }
 

@@ -92,7 +92,7 @@ fn steady_state_allocations_per_sample() {
     );
 }
 
-/// The ceiling the test holds: 147.7 allocations per sample measured when it was written, 143.7
-/// once the running filter stopped cloning its state (the optimiser's state and line search,
-/// each pass's per-step tables, the estimate's values remain).
-const CEILING: f64 = 145.0;
+/// The ceiling the test holds: 147.7 allocations per sample measured when it was written, 141.7
+/// once the running filter and the window pass stopped cloning their states (the optimiser's
+/// state and line search, each pass's per-step tables, the estimate's values remain).
+const CEILING: f64 = 142.0;
