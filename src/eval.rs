@@ -23,6 +23,8 @@ use kfml_core::adequacy::Adequacy;
 use kfml_core::baseline::{Baseline, BaselineChoice, EvidenceScratch};
 use kfml_core::detect::{DetectConfig, FaultKind, Method, WindowEvidence};
 use kfml_core::estimator::{Estimator, EstimatorConfig};
+use kfml_core::fit::Information;
+use kfml_core::likelihood::WindowLikelihood;
 use kfml_core::model::Model;
 use kfml_core::sim::{simulate, Scenario, SimError};
 use kfml_core::stats::quantile as percentile;
@@ -43,7 +45,8 @@ struct WindowRecord {
     nll_nominal: Option<f64>,
     /// √diag(I⁻¹) at the true parameters.
     crlb_sd: Vec<Option<f64>>,
-    /// √diag(I⁻¹) at p̂: the standard errors the expected (Fisher) information would give.
+    /// √diag(I⁻¹) at p̂: the standard errors the expected (Fisher) information gives (the
+    /// published ones under `information: fisher`).
     fisher_std: Vec<Option<f64>>,
     p_true: Vec<f64>,
     /// The model's adequacy at p̂ (None where the fit failed), as the estimator judged it (against
@@ -233,6 +236,7 @@ fn run_one(
     let mut est = Estimator::new("eval", model.clone(), cfg.clone());
     let np = model.n_params();
     let nominal = model.nominal();
+    let exact = WindowLikelihood::has_exact_gradient(model);
     let p_true = data
         .p
         .as_ref()
@@ -259,12 +263,20 @@ fn run_one(
         };
         let crlb_sd = inverse_sd(&truth);
         let p_hat: Vec<f64> = e.parameters.values().copied().collect();
-        let fisher_std = inverse_sd(&p_hat);
+        let std: Vec<Option<f64>> = e.std.values().copied().collect();
+        // Under `information: fisher` the published std is the Fisher one already (a pass
+        // fewer per window); under `observed`, the Fisher std at p̂ to compare with (none for a
+        // model without exact gradients, whose std is always the observed one).
+        let fisher_std = if cfg.fit.information == Information::Fisher && exact {
+            std.clone()
+        } else {
+            inverse_sd(&p_hat)
+        };
         out.push(WindowRecord {
             t: e.t,
             t_start: e.window.t_start,
             p_hat,
-            std: e.std.values().copied().collect(),
+            std,
             nll_hat: fit.nll,
             nll_nominal: est.nll_at(&nominal),
             crlb_sd,
