@@ -129,7 +129,6 @@ fn summary(name: &str, mut v: Vec<f64>) -> String {
     )
 }
 
-/// Case a with the duration set to `seconds`, written next to the target dir.
 /// The time of the first fault of a scenario file.
 fn scenario_fault_time(path: &Path) -> f64 {
     let v: serde_json::Value =
@@ -139,6 +138,7 @@ fn scenario_fault_time(path: &Path) -> f64 {
         .expect("the scenario has a fault")
 }
 
+/// Case a with the duration set to `seconds`, written next to the target dir.
 fn scenario_file(seconds: f64) -> PathBuf {
     let text = std::fs::read_to_string(repo("config/scenarios/case-a.json")).unwrap();
     let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();

@@ -629,9 +629,10 @@ pub struct Isolator {
     /// first such window, against which later windows are tested for a new change.
     reference: Option<Vec<f64>>,
     searches: u64,
-    /// χ²_k(1 − `alpha_reopen`) with its k, computed once (a settled fault tests every alarm
-    /// window against it, and a χ² quantile costs as much as a short filter pass).
-    reopen_critical: Option<(usize, f64)>,
+    /// χ²_k(1 − `alpha_reopen`) for the model's k parameters, computed once (a settled fault
+    /// tests every alarm window against it, and a χ² quantile costs as much as a short filter
+    /// pass).
+    reopen_critical: Option<f64>,
 }
 
 impl Isolator {
@@ -765,15 +766,10 @@ impl Isolator {
             let nll_ref = lik
                 .nll(model, reference, prior, span, None)
                 .unwrap_or(f64::INFINITY);
-            let k = p_hat.len().max(1);
-            let critical = match self.reopen_critical {
-                Some((k0, c)) if k0 == k => c,
-                _ => {
-                    let c = chi2(k, 1.0 - self.cfg.alpha_reopen.clamp(1e-15, 0.5));
-                    self.reopen_critical = Some((k, c));
-                    c
-                }
-            };
+            let alpha = self.cfg.alpha_reopen.clamp(1e-15, 0.5);
+            let critical = *self
+                .reopen_critical
+                .get_or_insert_with(|| chi2(p_hat.len().max(1), 1.0 - alpha));
             if !(2.0 * (nll_ref - nll_hat) > critical) {
                 return Ok(false);
             }

@@ -838,19 +838,14 @@ impl Ctx<'_> {
                                 .map(|n| self.symbols.index(n))
                                 .collect();
                             match dsyms {
-                                Some(dsyms) if dsyms.is_empty() => {
-                                    Entry::Const(dexpr.eval(&[]).unwrap_or(f64::NAN))
-                                }
-                                // A derivative of the constants alone (∂(θ kt/(N Im))/∂θ): a
-                                // constant entry, evaluated once. exmex keeps every variable of
-                                // the entry in the derivative's list, so the variables it uses
-                                // are those of its text parsed again.
-                                Some(_) if self.constants_only(&dexpr).is_some() => {
-                                    Entry::Const(self.constants_only(&dexpr).unwrap_or(f64::NAN))
-                                }
-                                Some(dsyms) => Entry::Expr {
-                                    expr: Box::new(dexpr),
-                                    symbols: dsyms,
+                                // A derivative of the constants alone (∂(θ kt/(N Im))/∂θ, or a
+                                // number): a constant entry, evaluated once.
+                                Some(dsyms) => match self.constants_only(&dexpr) {
+                                    Some(v) => Entry::Const(v),
+                                    None => Entry::Expr {
+                                        expr: Box::new(dexpr),
+                                        symbols: dsyms,
+                                    },
                                 },
                                 None => Entry::Const(f64::NAN),
                             }
@@ -866,6 +861,8 @@ impl Ctx<'_> {
     }
 
     /// The value of `expr` when the variables its text uses are all constants of the model.
+    /// (exmex keeps every variable of an entry in its derivative's list, used or not: the
+    /// variables used are those of the derivative's text parsed again.)
     fn constants_only(&self, expr: &Expr) -> Option<f64> {
         let again = Expr::parse(expr.unparse()).ok()?;
         let vals: Option<Vec<f64>> = again

@@ -270,11 +270,6 @@ impl<T> ByName<T> {
         ByName { names, values }
     }
 
-    /// The names, in order.
-    pub fn names(&self) -> &Arc<[String]> {
-        &self.names
-    }
-
     /// The values, in the names' order.
     pub fn as_slice(&self) -> &[T] {
         &self.values
@@ -294,12 +289,6 @@ impl<T> ByName<T> {
     pub fn get<Q: AsRef<str> + ?Sized>(&self, name: &Q) -> Option<&T> {
         let i = self.position(name.as_ref())?;
         Some(&self.values[i])
-    }
-
-    /// The value named `name`, to change.
-    pub fn get_mut<Q: AsRef<str> + ?Sized>(&mut self, name: &Q) -> Option<&mut T> {
-        let i = self.position(name.as_ref())?;
-        Some(&mut self.values[i])
     }
 
     /// Index of `name` in the names.
@@ -464,11 +453,6 @@ impl Rows {
     /// The rows, in order.
     pub fn iter(&self) -> std::slice::ChunksExact<'_, f64> {
         self.data.chunks_exact(self.width.max(1))
-    }
-
-    /// All numbers, row after row.
-    pub fn as_flat(&self) -> &[f64] {
-        &self.data
     }
 }
 
