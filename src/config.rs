@@ -41,6 +41,9 @@
 //! - `zenoh_config` — a Zenoh config file (JSON5) used when `--zenoh-config` is not given;
 //! - `baseline_dir` — a folder where each stream's learnt baseline is written (`<stream>.json`)
 //!   and from which the baselines are reloaded at start (default null: not stored);
+//! - `fleet` — share the streams with every other `kfml serve` on the prefix ([`FleetFile`]:
+//!   `enabled`, default false, the daemon owning every stream; `checkpoint_every`,
+//!   `recover_timeout_ms`);
 //! - `estimator` — the estimator settings, [`EstimatorSettings`]: the keys are its fields and
 //!   are also the estimator flags (`alpha_name`, `--alpha-name`); unset keys keep
 //!   [`EstimatorConfig::default`] (the README's configuration table lists the defaults, and
@@ -76,6 +79,11 @@ pub const DEFAULT_SEARCH_DEFER_MS: u64 = 20;
 pub const DEFAULT_DRAIN_TIMEOUT_MS: u64 = 1000;
 /// Default `idle_timeout_ms` (10 minutes).
 pub const DEFAULT_IDLE_TIMEOUT_MS: u64 = 600_000;
+/// Default `fleet.checkpoint_every`: estimates between two checkpoints of a stream.
+pub const DEFAULT_CHECKPOINT_EVERY: u64 = 10;
+/// Default `fleet.recover_timeout_ms`: how long a takeover waits for the checkpoint and the
+/// publisher's cache.
+pub const DEFAULT_RECOVER_TIMEOUT_MS: u64 = 2000;
 /// Default `time_reset_s`.
 pub const DEFAULT_TIME_RESET_S: f64 = 1.0;
 
@@ -142,9 +150,43 @@ pub struct ConfigFile {
     pub zenoh_config: Option<PathBuf>,
     /// Folder of the streams' baselines, relative to the config file's directory.
     pub baseline_dir: Option<PathBuf>,
+    /// Fleet mode (streams shared with the other daemons on the prefix).
+    #[serde(default)]
+    pub fleet: FleetFile,
     /// Estimator settings.
     #[serde(default)]
     pub estimator: EstimatorSettings,
+}
+
+/// The config file's `fleet` section.
+#[derive(Debug, Clone, Default, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct FleetFile {
+    /// Share the streams with the other daemons on the prefix (default false; `--fleet`).
+    pub enabled: Option<bool>,
+    /// Estimates of a stream between two of its checkpoints.
+    pub checkpoint_every: Option<u64>,
+    /// How long a takeover waits for the checkpoint and the publisher's cache, ms.
+    pub recover_timeout_ms: Option<u64>,
+}
+
+/// Fleet mode, resolved: membership by liveliness tokens, ownership by rendezvous hashing,
+/// checkpoints and recovery from the publishers' caches (see [`crate::service::fleet`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FleetConfig {
+    /// Estimates of a stream between two of its checkpoints.
+    pub checkpoint_every: u64,
+    /// How long a takeover waits for the checkpoint and the publisher's cache.
+    pub recover_timeout: Duration,
+}
+
+impl Default for FleetConfig {
+    fn default() -> Self {
+        FleetConfig {
+            checkpoint_every: DEFAULT_CHECKPOINT_EVERY,
+            recover_timeout: Duration::from_millis(DEFAULT_RECOVER_TIMEOUT_MS),
+        }
+    }
 }
 
 impl ConfigFile {
@@ -223,6 +265,11 @@ pub struct ServeArgs {
     /// at start, so that a restart does not relearn.
     #[arg(long, value_name = "DIR")]
     pub baseline_dir: Option<PathBuf>,
+    /// Fleet mode: share the streams with every other `kfml serve --fleet` on the prefix
+    /// (liveliness membership, rendezvous ownership, takeover from checkpoints and the
+    /// publishers' caches).
+    #[arg(long)]
+    pub fleet: bool,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub estimator: EstimatorSettings,
@@ -288,6 +335,8 @@ pub struct ServeConfig {
     pub cpu_latency_us: Option<u32>,
     /// Folder of the streams' baselines (None: not stored).
     pub baseline_dir: Option<PathBuf>,
+    /// Fleet mode (None: the daemon owns every stream).
+    pub fleet: Option<FleetConfig>,
     /// The Zenoh session's config.
     pub zenoh: zenoh::Config,
 }
@@ -318,6 +367,7 @@ impl ServeConfig {
             time_reset_s: DEFAULT_TIME_RESET_S,
             cpu_latency_us: None,
             baseline_dir: None,
+            fleet: None,
             zenoh,
         }
     }
@@ -400,6 +450,17 @@ impl ServeConfig {
             c.cpu_latency_us = Some(v);
         }
         c.baseline_dir = args.baseline_dir.clone().or(file.baseline_dir.clone());
+        if args.fleet || file.fleet.enabled == Some(true) {
+            let f = &file.fleet;
+            let mut fleet = FleetConfig::default();
+            if let Some(v) = f.checkpoint_every {
+                fleet.checkpoint_every = v;
+            }
+            if let Some(v) = f.recover_timeout_ms {
+                fleet.recover_timeout = Duration::from_millis(v);
+            }
+            c.fleet = Some(fleet);
+        }
         c.validate(|field| {
             let flag_set = match field {
                 "prefix" => args.prefix.is_some(),
@@ -432,6 +493,9 @@ impl ServeConfig {
         }
         if self.max_queue == 0 {
             fail("max_queue", "must be at least 1".into())?;
+        }
+        if self.fleet.as_ref().is_some_and(|f| f.checkpoint_every == 0) {
+            fail("fleet.checkpoint_every", "must be at least 1".into())?;
         }
         if !(self.time_reset_s.is_finite() && self.time_reset_s > 0.0) {
             fail(

@@ -30,5 +30,6 @@ pub mod cli;
 pub mod config;
 pub mod demo;
 pub mod eval;
+pub mod fleet_cli;
 pub mod report;
 pub mod service;

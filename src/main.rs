@@ -94,6 +94,12 @@ enum Command {
     },
     /// Ask a running daemon for a stream's baseline, or to relearn it (a Zenoh client).
     Baseline(kfml::calibrate::BaselineArgs),
+    /// The fleet of `kfml serve --fleet` daemons on a prefix (a Zenoh client).
+    Fleet {
+        #[command(subcommand)]
+        #[allow(missing_docs)]
+        action: kfml::fleet_cli::FleetAction,
+    },
     /// Validate a model file; print its dimensions and matrices at the nominal parameters and
     /// its exact discretisation at --dt.
     Check(kfml::check::CheckArgs),
@@ -192,6 +198,14 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 out.display()
             );
             Ok(())
+        }
+        Command::Fleet { action } => {
+            let kfml::fleet_cli::FleetAction::Status(args) = &action;
+            usage(args.check())?;
+            block_on(async move {
+                kfml::fleet_cli::run(&action).await?;
+                Ok(())
+            })
         }
         Command::Baseline(args) => {
             let (key, client) = usage(args.key())?;

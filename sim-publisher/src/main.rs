@@ -60,6 +60,11 @@ struct Cli {
     /// all at the same instant (a fleet's robots are not in phase).
     #[arg(long)]
     stagger: bool,
+    /// Samples kept per input and measurement key in the publisher's cache (zenoh-ext
+    /// AdvancedPublisher, with sample-miss detection): a `kfml serve --fleet` that takes a stream
+    /// over or restarts rebuilds its window from it; 0 = no cache.
+    #[arg(long, default_value_t = kfml_io::simpub::DEFAULT_CACHE)]
+    cache: usize,
     /// Log lines on stderr: `text` or `json` (one object per line).
     #[arg(long, value_enum, default_value = "text")]
     log_format: kfml_io::logging::LogFormat,
@@ -121,6 +126,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
         match_timeout: Duration::from_secs_f64(cli.wait),
         truth: !cli.no_truth,
         stagger: cli.stagger,
+        cache: cli.cache,
         ..PublishOptions::default()
     };
     let session = zenoh::open(zconfig)

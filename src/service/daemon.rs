@@ -16,14 +16,21 @@ use tracing::{error, info, warn};
 use crate::config::ServeConfig;
 
 use super::baselines::{serve_baselines, serve_relearn, BaselineStore};
+use super::fleet::{self, CheckpointStore, Membership};
 use super::pool::FitPool;
-use super::receiver::{Kind, RateLimit, Receiver};
+use super::receiver::{FleetState, Kind, RateLimit, Receiver};
+use super::registry::FleetCounters;
 use super::registry::Registry;
 use super::sink::{Sink, ZenohSink};
 use super::status::{serve_daemon_status, serve_status, DaemonInfo};
 use super::stream::{lock, Totals};
 use super::timer::keep_time;
 use super::{wakeup, Report};
+use kfml_core::wire::Checkpoint;
+use zenoh_ext::{AdvancedSubscriberBuilderExt, RecoveryConfig};
+
+/// Takeover fetches (checkpoint and cache gets of one stream) run at once.
+const FETCHES_AT_ONCE: usize = 8;
 
 /// How long, past the drain timeout, shutdown waits for the fits still in flight.
 const ABORT_GRACE: Duration = Duration::from_millis(300);
@@ -43,6 +50,19 @@ pub struct Daemon {
     pub(super) baselines: Arc<BaselineStore>,
     /// The CPU wake-up latency request, held until the run ends (`cpu_latency_us`).
     pub(super) wakeup: Option<wakeup::WakeupLatency>,
+    /// Fleet mode's declarations.
+    pub(super) fleet: Option<FleetParts>,
+}
+
+/// What fleet mode declares: the token, the watch on the other tokens, the checkpoints.
+pub(super) struct FleetParts {
+    token: zenoh::liveliness::LivelinessToken,
+    _members: zenoh::pubsub::Subscriber<()>,
+    _checkpoints: zenoh::pubsub::Subscriber<()>,
+    checkpoint_queryable: Queryable,
+    store: Arc<CheckpointStore>,
+    /// The sample subscribers: AdvancedSubscribers with recovery of missed samples.
+    subscribers: Vec<zenoh_ext::AdvancedSubscriber<()>>,
 }
 
 /// A queryable with the default FIFO handler.
@@ -87,6 +107,11 @@ impl Daemon {
             retired: Mutex::new(Totals::default()),
             started: Instant::now(),
             zid: session.zid().to_string(),
+            fleet: FleetCounters {
+                enabled: config.fleet.is_some(),
+                members: Mutex::new(vec![session.zid().to_string()]),
+                ..FleetCounters::default()
+            },
         });
         let receiver = Arc::new(Mutex::new(Receiver {
             pool: Arc::new(FitPool::start(config.workers, sink)?),
@@ -102,9 +127,18 @@ impl Daemon {
             ready: Vec::new(),
             closed: false,
             baselines: baselines.clone(),
+            fleet: None,
+            others: HashMap::new(),
         }));
+        let fleet = match &config.fleet {
+            Some(fc) => Some(start_fleet(&session, &prefix, fc, &receiver).await?),
+            None => None,
+        };
         let mut subscribers = Vec::new();
         for (kind, suffix) in [(Kind::Input, "input"), (Kind::Measurement, "measurement")] {
+            if fleet.is_some() {
+                continue;
+            }
             let key = Keys::new(prefix.as_str()).all(suffix);
             let rx = receiver.clone();
             let sub = session
@@ -175,6 +209,7 @@ impl Daemon {
             baseline_queryables,
             baselines,
             wakeup,
+            fleet,
         })
     }
 
@@ -197,7 +232,24 @@ impl Daemon {
             baseline_queryables,
             baselines,
             wakeup: _wakeup,
+            fleet,
         } = self;
+        let (fleet_token, fleet_subscribers, fleet_rest, checkpoint_task) = match fleet {
+            Some(f) => {
+                let task = tokio::spawn(serve_checkpoints(
+                    f.checkpoint_queryable,
+                    f.store,
+                    config.prefix.clone(),
+                ));
+                (
+                    Some(f.token),
+                    f.subscribers,
+                    Some((f._members, f._checkpoints)),
+                    Some(task),
+                )
+            }
+            None => (None, vec![], None, None),
+        };
         let baseline_task = tokio::spawn(serve_baselines(
             baseline_queryables.0,
             baselines.clone(),
@@ -230,6 +282,11 @@ impl Daemon {
                 warn!("undeclaring a subscriber: {e}");
             }
         }
+        for sub in fleet_subscribers {
+            if let Err(e) = sub.undeclare().await {
+                warn!("undeclaring a subscriber: {e}");
+            }
+        }
         timer_task.abort();
         let pool = {
             let mut rx = lock(&receiver);
@@ -244,6 +301,18 @@ impl Daemon {
             if !pool.wait_idle(ABORT_GRACE).await {
                 error!("fits still running {ABORT_GRACE:?} past the drain timeout; leaving them");
             }
+        }
+        if let Some(token) = fleet_token {
+            // Hand the streams over: the last checkpoints first, then the token goes, and the
+            // new owners take the samples since from the publishers' caches.
+            hand_over(&session, &registry).await;
+            if let Err(e) = token.undeclare().await {
+                warn!("withdrawing the liveliness token: {e}");
+            }
+        }
+        drop(fleet_rest);
+        if let Some(t) = checkpoint_task {
+            t.abort();
         }
         status_task.abort();
         daemon_status_task.abort();
@@ -277,4 +346,194 @@ impl Daemon {
         }
         Ok(report)
     }
+}
+
+/// Fleet mode's start ([`super::fleet`]): the liveliness token, the live set (a liveliness get,
+/// then a subscriber for the changes), the checkpoint replica and its queryable, and the sample
+/// subscribers (AdvancedSubscribers with recovery: a missed sample is fetched from its
+/// publisher's cache).
+async fn start_fleet(
+    session: &zenoh::Session,
+    prefix: &str,
+    fc: &crate::config::FleetConfig,
+    receiver: &Arc<Mutex<Receiver>>,
+) -> Result<FleetParts> {
+    let keys = Keys::new(prefix);
+    let me = session.zid().to_string();
+    let zerr = anyhow::Error::from_boxed;
+    let store = Arc::new(CheckpointStore::default());
+    lock(receiver).fleet = Some(FleetState {
+        membership: Membership::new(&me),
+        session: session.clone(),
+        runtime: tokio::runtime::Handle::current(),
+        checkpoints: store.clone(),
+        recover_timeout: fc.recover_timeout,
+        checkpoint_every: fc.checkpoint_every,
+        fetches: Arc::new(tokio::sync::Semaphore::new(FETCHES_AT_ONCE)),
+        receiver: Arc::downgrade(receiver),
+    });
+    let token = session
+        .liveliness()
+        .declare_token(keys.daemon_token(&me))
+        .await
+        .map_err(zerr)
+        .context("cannot declare the daemon's liveliness token")?;
+    let update = {
+        let rx = receiver.clone();
+        move |zid: &str, alive: bool| {
+            let mut r = lock(&rx);
+            let changed = r
+                .fleet
+                .as_mut()
+                .is_some_and(|f| f.membership.update(zid, alive));
+            if changed {
+                r.membership_changed(Instant::now());
+            }
+        }
+    };
+    let members = {
+        let update = update.clone();
+        session
+            .liveliness()
+            .declare_subscriber(keys.daemon_tokens())
+            .history(true)
+            .callback(move |sample| {
+                if let Some(zid) = fleet::token_zid(sample.key_expr().as_str()) {
+                    update(zid, sample.kind() == zenoh::sample::SampleKind::Put);
+                }
+            })
+            .await
+            .map_err(zerr)
+            .context("cannot watch the daemons' liveliness tokens")?
+    };
+    // The live set before the first sample, so that no stream is taken for a moment.
+    match session
+        .liveliness()
+        .get(keys.daemon_tokens())
+        .timeout(fc.recover_timeout)
+        .await
+    {
+        Ok(replies) => {
+            while let Ok(reply) = replies.recv_async().await {
+                if let Ok(s) = reply.result() {
+                    if let Some(zid) = fleet::token_zid(s.key_expr().as_str()) {
+                        update(zid, true);
+                    }
+                }
+            }
+        }
+        Err(e) => warn!("cannot list the daemons: {e}"),
+    }
+    let checkpoints = {
+        let store = store.clone();
+        session
+            .declare_subscriber(keys.all("checkpoint"))
+            .callback(move |sample| {
+                if let Ok(c) = serde_json::from_slice::<Checkpoint>(&sample.payload().to_bytes()) {
+                    store.insert(c);
+                }
+            })
+            .await
+            .map_err(zerr)
+            .context("cannot subscribe to the checkpoints")?
+    };
+    let checkpoint_queryable = session
+        .declare_queryable(keys.all("checkpoint"))
+        .await
+        .map_err(zerr)
+        .context("cannot declare the checkpoint queryable")?;
+    let mut subscribers = Vec::new();
+    for (kind, suffix) in [(Kind::Input, "input"), (Kind::Measurement, "measurement")] {
+        let key = keys.all(suffix);
+        let rx = receiver.clone();
+        let sub = session
+            .declare_subscriber(key.clone())
+            .recovery(RecoveryConfig::default().heartbeat())
+            .callback(move |sample| lock(&rx).handle(kind, &sample, Instant::now()))
+            .await
+            .map_err(zerr)
+            .with_context(|| format!("cannot subscribe to {key}"))?;
+        subscribers.push(sub);
+    }
+    let n = lock(receiver)
+        .fleet
+        .as_ref()
+        .map_or(1, |f| f.membership.members.len());
+    info!(zid = %me, members = n, "fleet mode: token {}", keys.daemon_token(&me));
+    Ok(FleetParts {
+        token,
+        _members: members,
+        _checkpoints: checkpoints,
+        checkpoint_queryable,
+        store,
+        subscribers,
+    })
+}
+
+/// Answers gets on `<prefix>/*/checkpoint` from the replica of every stream's latest checkpoint.
+async fn serve_checkpoints(queryable: Queryable, store: Arc<CheckpointStore>, prefix: String) {
+    let keys = Keys::new(prefix.as_str());
+    while let Ok(query) = queryable.recv_async().await {
+        let ke = query.key_expr().clone();
+        let found = if ke.is_wild() {
+            store.matching(|id| {
+                zenoh::key_expr::KeyExpr::new(keys.checkpoint(id)).is_ok_and(|k| ke.intersects(&k))
+            })
+        } else {
+            // One stream: a lookup, not a scan of every stream.
+            keys.stream_of(ke.as_str(), "checkpoint")
+                .and_then(|id| store.get(id))
+                .into_iter()
+                .collect()
+        };
+        let answers: Vec<(String, String)> = found
+            .into_iter()
+            .filter_map(|c| Some((keys.checkpoint(&c.stream), serde_json::to_string(&c).ok()?)))
+            .collect();
+        for (key, json) in answers {
+            if let Err(e) = query
+                .reply(key, json)
+                .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                .await
+            {
+                tracing::debug!("checkpoint reply failed: {e}");
+            }
+        }
+    }
+}
+
+/// Puts the final checkpoint (`handed_over`) of every stream this daemon has, after its fits
+/// drained: the next owner continues `seq` exactly.
+async fn hand_over(session: &zenoh::Session, registry: &Registry) {
+    let streams: Vec<_> = registry
+        .streams
+        .read()
+        .unwrap_or_else(|p| p.into_inner())
+        .values()
+        .cloned()
+        .collect();
+    let keys = Keys::new(registry.prefix.as_str());
+    let mut put = 0;
+    for s in streams {
+        let c = {
+            let engine = lock(&s.engine);
+            s.checkpoint(&engine, true)
+        };
+        let Some(c) = c else { continue };
+        let Ok(json) = fleet::to_json(&c) else {
+            continue;
+        };
+        match session
+            .put(keys.checkpoint(&c.stream), json)
+            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            .await
+        {
+            Ok(()) => put += 1,
+            Err(e) => warn!(stream = %c.stream, "cannot put the final checkpoint: {e}"),
+        }
+    }
+    info!(
+        streams = put,
+        "handed the streams over: final checkpoints put"
+    );
 }

@@ -21,6 +21,7 @@ use kfml_core::wire::BaselineStatus;
 use kfml_core::wire::{InputSample, MeasurementSample};
 
 use super::baselines::BaselineStore;
+use super::fleet::{recover, CheckpointStore, Membership, Recovered, Ring};
 use super::intake::{parse_input, parse_measurement, Reason, Rejection};
 use super::pairing::{Pairing, Ready};
 use super::pool::FitPool;
@@ -31,6 +32,10 @@ use super::Report;
 /// Distinct refused stream ids remembered, as 64-bit hashes (≈ 2.4 MB at most); beyond,
 /// `refused_streams` stops growing while `refused_samples` still counts.
 pub const MAX_REFUSED_IDS: usize = 200_000;
+
+/// How long a takeover of a stream whose owner vanished (no hand-over) waits, in case the owner
+/// comes back: a link that drops and reconnects within it moves no stream.
+const LEAVE_GRACE: Duration = Duration::from_millis(300);
 
 /// Minimum interval between two rejection warnings of one stream.
 const LOG_INTERVAL: Duration = Duration::from_secs(1);
@@ -73,6 +78,26 @@ pub(super) struct RecvStream {
     pub(super) log: RateLimit,
     /// When the stream was created or last accepted a sample.
     pub(super) last_active: Instant,
+    /// While a takeover fetches the stream's checkpoint and cached samples: the live samples
+    /// that arrived meanwhile, fed after the cached ones.
+    pub(super) recovering: Option<Vec<Parsed>>,
+}
+
+/// The receiver's part of fleet mode ([`super::fleet`]).
+pub(super) struct FleetState {
+    /// Who is alive, and so who owns what.
+    pub(super) membership: Membership,
+    pub(super) session: zenoh::Session,
+    /// Where the takeover fetches run (the receive callback must not wait).
+    pub(super) runtime: tokio::runtime::Handle,
+    /// The latest checkpoint of every stream.
+    pub(super) checkpoints: Arc<CheckpointStore>,
+    pub(super) recover_timeout: Duration,
+    pub(super) checkpoint_every: u64,
+    /// Takeover fetches allowed at once.
+    pub(super) fetches: Arc<tokio::sync::Semaphore>,
+    /// The receiver itself, for the takeover task to hand its result back.
+    pub(super) receiver: std::sync::Weak<std::sync::Mutex<Receiver>>,
 }
 
 /// The receive path: everything here is quick; fits run elsewhere.
@@ -95,6 +120,11 @@ pub(super) struct Receiver {
     pub(super) closed: bool,
     /// The streams' baselines.
     pub(super) baselines: Arc<BaselineStore>,
+    /// Fleet mode: membership, ownership and takeover (None: every stream is this daemon's).
+    pub(super) fleet: Option<FleetState>,
+    /// Fleet mode: the recent samples of the streams other daemons own (at most
+    /// `max_streams` streams).
+    pub(super) others: HashMap<String, Ring>,
 }
 
 /// A parsed sample.
@@ -146,7 +176,54 @@ impl Receiver {
                 return;
             }
         };
-        if !self.streams.contains_key(id) && !self.create(id, now) {
+        if let Some(f) = &self.fleet {
+            if !f.membership.owns(id) {
+                // Another daemon's stream: dropped unparsed (its owner estimates it). Its id is
+                // kept, so that a takeover can start as soon as its owner leaves.
+                self.registry
+                    .fleet
+                    .not_owned
+                    .fetch_add(1, Ordering::Relaxed);
+                let cap = self.replay_len();
+                if sample.payload().len() > self.config.max_payload_bytes {
+                    return;
+                }
+                if let Some(ring) = self.others.get_mut(id) {
+                    ring.push(
+                        kind == Kind::Measurement,
+                        sample.payload().to_bytes().into_owned(),
+                        cap,
+                    );
+                } else if self.others.len() < self.config.max_streams {
+                    let mut ring = Ring::default();
+                    ring.push(
+                        kind == Kind::Measurement,
+                        sample.payload().to_bytes().into_owned(),
+                        cap,
+                    );
+                    self.others.insert(id.to_string(), ring);
+                }
+                return;
+            }
+        }
+        if !self.streams.contains_key(id) {
+            if !self.create(id, now) {
+                return;
+            }
+            if self.fleet.is_some() {
+                self.start_recovery(id);
+            }
+        }
+        if self.streams[id].recovering.is_some() {
+            match self.parse(kind, sample) {
+                Ok(p) => self
+                    .streams
+                    .get_mut(id)
+                    .and_then(|s| s.recovering.as_mut())
+                    .expect("recovering")
+                    .push(p),
+                Err(rej) => self.streams[id].shared.reject(rej.reason),
+            }
             return;
         }
         let result = self.parse(kind, sample).and_then(|p| {
@@ -166,6 +243,274 @@ impl Receiver {
         self.release(id, now, false);
     }
 
+    /// Starts the takeover of stream `id` (new here, and ours): fetches its checkpoint and
+    /// cached samples in the background; its live samples wait in `recovering` meanwhile.
+    pub(super) fn start_recovery(&mut self, id: &str) {
+        let Some(f) = &self.fleet else {
+            return;
+        };
+        if let Some(s) = self.streams.get_mut(id) {
+            s.recovering = Some(Vec::new());
+        }
+        // The samples this daemon kept while another owned the stream: enough for a fitted
+        // first estimate, they spare the publisher's cache.
+        let est = &self.config.estimator;
+        let ring = self
+            .others
+            .remove(id)
+            .filter(|r| r.measurements.len() > est.window + est.lead_in_len());
+        let (session, store, timeout) =
+            (f.session.clone(), f.checkpoints.clone(), f.recover_timeout);
+        let max_samples = self.replay_len();
+        let (receiver, prefix, id) = (
+            f.receiver.clone(),
+            self.registry.prefix.clone(),
+            id.to_string(),
+        );
+        let permits = f.fetches.clone();
+        f.runtime.spawn(async move {
+            // A few fetches at a time: a burst of takeovers (a daemon gone, 1/k of the fleet)
+            // would otherwise time out on the router's reply throughput.
+            let started = Instant::now();
+            // A stream whose owner vanished without handing it over: wait out a short
+            // disconnection (a missed lease under load, a flapping link), and take it only if
+            // it is still ours then.
+            // A clean hand-over's final checkpoint may come just after the token went (Zenoh
+            // sends declarations ahead of data): it ends the wait at once.
+            if store.get(&id).is_some_and(|c| !c.handed_over) {
+                while started.elapsed() < LEAVE_GRACE
+                    && store.get(&id).is_some_and(|c| !c.handed_over)
+                {
+                    tokio::time::sleep(Duration::from_millis(10)).await;
+                }
+                let Some(rx) = receiver.upgrade() else { return };
+                if !lock(&rx).still_ours(&id) {
+                    return;
+                }
+            }
+            if let Some(ring) = ring {
+                let rec = Recovered {
+                    checkpoint: store.get(&id),
+                    inputs: ring.inputs.into(),
+                    measurements: ring.measurements.into(),
+                    complete: true,
+                    fetch: Duration::ZERO,
+                    queued: started.elapsed(),
+                };
+                if let Some(rx) = receiver.upgrade() {
+                    lock(&rx).finish_recovery(&id, rec, Instant::now());
+                }
+                return;
+            }
+            let _permit = permits.acquire().await;
+            let queued = started.elapsed();
+            let mut rec = recover(&session, &prefix, &id, &store, timeout, max_samples).await;
+            // A stream with a checkpoint has cached samples: none means the get found no route
+            // (this daemon's link is down for the moment); retry until the timeout.
+            while rec.checkpoint.is_some()
+                && rec.measurements.is_empty()
+                && started.elapsed() < timeout
+            {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                rec = recover(&session, &prefix, &id, &store, timeout, max_samples).await;
+                rec.complete &= started.elapsed() < timeout;
+            }
+            if rec.checkpoint.is_some() && rec.measurements.is_empty() {
+                rec.complete = false;
+            }
+            rec.fetch = started.elapsed() - queued;
+            rec.queued = queued;
+            if let Some(rx) = receiver.upgrade() {
+                lock(&rx).finish_recovery(&id, rec, Instant::now());
+            }
+        });
+    }
+
+    /// Samples of each kind a takeover replays at most: the span of the first fit, plus what
+    /// came since the checkpoint and during the takeover.
+    pub(super) fn replay_len(&self) -> usize {
+        let est = &self.config.estimator;
+        let every = self
+            .fleet
+            .as_ref()
+            .map_or(0, |f| f.checkpoint_every as usize);
+        est.window + est.lead_in_len() + 2 * every + 30
+    }
+
+    /// Whether stream `id` is still this daemon's (after a takeover's grace); if not, the
+    /// state made for it is dropped (nothing was published for it).
+    pub(super) fn still_ours(&mut self, id: &str) -> bool {
+        if self.fleet.as_ref().is_some_and(|f| f.membership.owns(id)) {
+            return true;
+        }
+        if self.streams.get(id).is_some_and(|s| s.recovering.is_some()) {
+            self.streams.remove(id);
+            self.registry
+                .streams
+                .write()
+                .unwrap_or_else(|p| p.into_inner())
+                .remove(id);
+            self.others.entry(id.to_string()).or_default();
+        }
+        false
+    }
+
+    /// Ends the takeover of stream `id`: the worker is told the checkpoint (the next `seq`,
+    /// the epoch, and up to which `t` samples are replayed unpublished), then the cached
+    /// samples and the live ones that waited are fed in time order, each once.
+    pub(super) fn finish_recovery(&mut self, id: &str, rec: Recovered, now: Instant) {
+        if self.closed {
+            return;
+        }
+        let Some(waiting) = self.streams.get_mut(id).and_then(|s| s.recovering.take()) else {
+            return;
+        };
+        let mut samples: Vec<(u8, Parsed)> = Vec::new();
+        let mut cached = 0u64;
+        for (kind, list) in [
+            (Kind::Input, &rec.inputs),
+            (Kind::Measurement, &rec.measurements),
+        ] {
+            for payload in list {
+                if let Ok(p) = self.parse_payload(kind, payload) {
+                    cached += 1;
+                    samples.push((kind as u8, p));
+                }
+            }
+        }
+        samples.extend(waiting.into_iter().map(|p| {
+            let k = match p {
+                Parsed::Input(_) => Kind::Input,
+                Parsed::Measurement(_) => Kind::Measurement,
+            };
+            (k as u8, p)
+        }));
+        // Inputs first at equal times, so that a measurement finds its input at once.
+        samples.sort_by(|a, b| a.1.t().total_cmp(&b.1.t()).then(a.0.cmp(&b.0)));
+        let (next_seq, epoch, silent_until) = match &rec.checkpoint {
+            Some(c) => (Some(c.seq + 1), c.epoch + 1, c.t),
+            None => (None, 0, f64::NEG_INFINITY),
+        };
+        {
+            let s = &self.streams[id];
+            lock(&s.shared.work).jobs.push_back(Job::Resume {
+                next_seq,
+                epoch,
+                silent_until,
+            });
+        }
+        self.registry
+            .fleet
+            .takeovers
+            .fetch_add(1, Ordering::Relaxed);
+        self.registry
+            .fleet
+            .recovered_samples
+            .fetch_add(cached, Ordering::Relaxed);
+        let (mut last_in, mut last_meas) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+        for (_, p) in samples {
+            let last = match &p {
+                Parsed::Input(_) => &mut last_in,
+                Parsed::Measurement(_) => &mut last_meas,
+            };
+            if p.t() <= *last {
+                continue; // the same sample from the cache and live
+            }
+            *last = p.t();
+            if let Err(rej) = self.accept(id, p, now) {
+                self.streams[id].shared.reject(rej.reason);
+            }
+        }
+        if rec.complete {
+            let fetch_ms = rec.fetch.as_secs_f64() * 1e3;
+            let queued_ms = rec.queued.as_secs_f64() * 1e3;
+            info!(
+                stream = id,
+                cached, epoch, next_seq, queued_ms, fetch_ms, "took the stream over"
+            );
+        } else {
+            self.registry
+                .fleet
+                .recover_timeouts
+                .fetch_add(1, Ordering::Relaxed);
+            warn!(
+                stream = id,
+                cached,
+                epoch,
+                next_seq,
+                "took the stream over without the whole cache (a get timed out): samples \
+                 between the checkpoint and the first one here may be missing"
+            );
+        }
+        self.release(id, now, false);
+    }
+
+    /// After the live set changed: every stream this daemon no longer owns is handed over
+    /// (its queued work finishes, then its owner's last checkpoint is put) and forgotten.
+    pub(super) fn membership_changed(&mut self, now: Instant) {
+        let Some(f) = &self.fleet else {
+            return;
+        };
+        let lost: Vec<String> = self
+            .streams
+            .keys()
+            .filter(|id| !f.membership.owns(id))
+            .cloned()
+            .collect();
+        let (members, changes) = (f.membership.members.clone(), f.membership.changes);
+        for id in &lost {
+            self.release(id, now, true);
+            let Some(s) = self.streams.remove(id) else {
+                continue;
+            };
+            self.registry
+                .streams
+                .write()
+                .unwrap_or_else(|p| p.into_inner())
+                .remove(id);
+            self.baselines.evict(id);
+            let start = {
+                let mut w = lock(&s.shared.work);
+                w.jobs.push_back(Job::HandOver(self.registry.clone()));
+                !std::mem::replace(&mut w.busy, true)
+            };
+            if start {
+                self.pool.submit(s.shared.clone());
+            }
+        }
+        self.registry
+            .fleet
+            .handed_over
+            .fetch_add(lost.len() as u64, Ordering::Relaxed);
+        // The streams gained: taken over now rather than at their next sample.
+        let gained: Vec<String> = self
+            .others
+            .keys()
+            .filter(|id| self.fleet.as_ref().is_some_and(|f| f.membership.owns(id)))
+            .cloned()
+            .collect();
+        for id in &gained {
+            if !self.streams.contains_key(id) && self.create(id, now) {
+                self.start_recovery(id);
+            }
+        }
+        for id in &lost {
+            self.others.entry(id.clone()).or_default();
+        }
+        let n = members.len();
+        *lock(&self.registry.fleet.members) = members;
+        self.registry
+            .fleet
+            .changes
+            .store(changes, Ordering::Relaxed);
+        info!(
+            members = n,
+            handed_over = lost.len(),
+            streams = self.streams.len(),
+            "the fleet changed"
+        );
+    }
+
     /// Checks the payload's size and parses it.
     pub(super) fn parse(&self, kind: Kind, sample: &Sample) -> Result<Parsed, Rejection> {
         let max_payload = self.config.max_payload_bytes;
@@ -176,10 +521,14 @@ impl Receiver {
                 format!("{} bytes (at most {max_payload})", payload.len()),
             ));
         }
-        let bytes = payload.to_bytes();
+        self.parse_payload(kind, &payload.to_bytes())
+    }
+
+    /// Parses a payload whose size was checked.
+    pub(super) fn parse_payload(&self, kind: Kind, bytes: &[u8]) -> Result<Parsed, Rejection> {
         match kind {
-            Kind::Input => parse_input(&bytes).map(Parsed::Input),
-            Kind::Measurement => parse_measurement(&bytes).map(Parsed::Measurement),
+            Kind::Input => parse_input(bytes).map(Parsed::Input),
+            Kind::Measurement => parse_measurement(bytes).map(Parsed::Measurement),
         }
     }
 
@@ -335,6 +684,11 @@ impl Receiver {
             self.config.search_defer,
             self.baselines.clone(),
         ));
+        if let Some(f) = &self.fleet {
+            let mut e = lock(&shared.engine);
+            e.owner = Some(f.membership.me.clone());
+            e.checkpoint_every = f.checkpoint_every;
+        }
         let pairing = self.new_pairing();
         self.registry
             .streams
@@ -349,6 +703,7 @@ impl Receiver {
                 armed: None,
                 log: RateLimit::default(),
                 last_active: now,
+                recovering: None,
             },
         );
         debug!(stream = id, "new stream");

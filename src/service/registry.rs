@@ -6,10 +6,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::Instant;
 
-use super::stream::{lock, DaemonCounts, StreamShared, Totals};
+use super::stream::{lock, DaemonCounts, FleetStatus, StreamShared, Totals};
 
 /// What the status queryables and the receiver share.
-pub(super) struct Registry {
+pub(crate) struct Registry {
     pub(super) prefix: String,
     pub(super) max_streams: usize,
     pub(super) streams: RwLock<HashMap<String, Arc<StreamShared>>>,
@@ -21,6 +21,45 @@ pub(super) struct Registry {
     pub(super) retired: Mutex<Totals>,
     pub(super) started: Instant,
     pub(super) zid: String,
+    /// Fleet mode's counts (zeros without it).
+    pub(super) fleet: FleetCounters,
+}
+
+/// Fleet mode's counts, shared by the receiver, the workers and the status queryable.
+#[derive(Debug, Default)]
+pub(super) struct FleetCounters {
+    /// Whether the daemon runs in fleet mode.
+    pub(super) enabled: bool,
+    /// The live daemons as last seen (ids, sorted).
+    pub(super) members: Mutex<Vec<String>>,
+    /// Times the live set changed.
+    pub(super) changes: AtomicU64,
+    /// Samples of streams other daemons own, dropped unparsed.
+    pub(super) not_owned: AtomicU64,
+    /// Streams taken over (new here and ours: fetched from the checkpoint and the caches).
+    pub(super) takeovers: AtomicU64,
+    /// Samples fetched from the publishers' caches at takeovers.
+    pub(super) recovered_samples: AtomicU64,
+    /// Streams given away to another daemon.
+    pub(super) handed_over: AtomicU64,
+    /// Takeovers whose cache gets timed out.
+    pub(super) recover_timeouts: AtomicU64,
+}
+
+impl FleetCounters {
+    /// The status section, None outside fleet mode.
+    pub(super) fn status(&self, owned: usize) -> Option<FleetStatus> {
+        self.enabled.then(|| FleetStatus {
+            members: lock(&self.members).clone(),
+            owned_streams: owned,
+            ownership_changes: self.changes.load(Ordering::Relaxed),
+            not_owned_samples: self.not_owned.load(Ordering::Relaxed),
+            takeovers: self.takeovers.load(Ordering::Relaxed),
+            recovered_samples: self.recovered_samples.load(Ordering::Relaxed),
+            handed_over: self.handed_over.load(Ordering::Relaxed),
+            recover_timeouts: self.recover_timeouts.load(Ordering::Relaxed),
+        })
+    }
 }
 
 impl Registry {

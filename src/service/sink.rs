@@ -14,7 +14,7 @@ use zenoh::Wait;
 
 use kfml_core::baseline::Baseline;
 use kfml_core::sink::OutputSink;
-use kfml_core::wire::{Estimate, FaultEvent};
+use kfml_core::wire::{Checkpoint, Estimate, FaultEvent};
 
 /// Opens the outputs of a stream (called once per stream, from a worker thread).
 pub trait Sink: Send + Sync + 'static {
@@ -28,8 +28,8 @@ pub trait StreamSink: OutputSink<Error = anyhow::Error> + Send {}
 
 impl<T: OutputSink<Error = anyhow::Error> + Send> StreamSink for T {}
 
-/// Publishes on `<prefix>/<stream>/estimate`, `<prefix>/<stream>/fault` and, when a baseline
-/// is learnt, `<prefix>/<stream>/baseline`; JSON,
+/// Publishes on `<prefix>/<stream>/estimate`, `<prefix>/<stream>/fault`, when a baseline
+/// is learnt `<prefix>/<stream>/baseline`, and in fleet mode `<prefix>/<stream>/checkpoint`; JSON,
 /// `CongestionControl::Block`.
 ///
 /// Through `Session::put`, not declared publishers: a declared publisher declares its key
@@ -67,6 +67,7 @@ impl Sink for ZenohSink {
             estimate: self.key(stream, "estimate")?,
             fault: self.key(stream, "fault")?,
             baseline: self.key(stream, "baseline")?,
+            checkpoint: self.key(stream, "checkpoint")?,
             estimate_len: 0,
         }))
     }
@@ -77,6 +78,7 @@ struct ZenohStreamSink {
     estimate: KeyExpr<'static>,
     fault: KeyExpr<'static>,
     baseline: KeyExpr<'static>,
+    checkpoint: KeyExpr<'static>,
     /// Length of the last estimate's JSON: the next one is written into a buffer of about that
     /// size at once (≈ 3.5 kB with the smoothed window; grown by doubling it was copied 6 times).
     estimate_len: usize,
@@ -114,6 +116,11 @@ impl OutputSink for ZenohStreamSink {
         let json = serde_json::to_vec(baseline)?;
         self.put(&self.baseline, json)
     }
+
+    fn checkpoint(&mut self, checkpoint: &Checkpoint) -> Result<()> {
+        let json = serde_json::to_vec(checkpoint)?;
+        self.put(&self.checkpoint, json)
+    }
 }
 
 /// What a [`MemorySink`] recorded, in publication order.
@@ -125,6 +132,8 @@ pub struct Recorded {
     pub faults: Vec<FaultEvent>,
     /// Every learnt baseline.
     pub baselines: Vec<Baseline>,
+    /// Every checkpoint (fleet mode).
+    pub checkpoints: Vec<Checkpoint>,
 }
 
 /// A sink that records everything in memory (tests, embedding).
@@ -158,6 +167,12 @@ impl OutputSink for MemorySink {
     fn baseline(&mut self, baseline: &Baseline) -> Result<()> {
         let mut r = self.recorded.lock().unwrap_or_else(|p| p.into_inner());
         r.baselines.push(baseline.clone());
+        Ok(())
+    }
+
+    fn checkpoint(&mut self, checkpoint: &Checkpoint) -> Result<()> {
+        let mut r = self.recorded.lock().unwrap_or_else(|p| p.into_inner());
+        r.checkpoints.push(checkpoint.clone());
         Ok(())
     }
 }

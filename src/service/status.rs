@@ -106,6 +106,7 @@ pub(super) async fn serve_daemon_status(
             idle_timeout_ms: info.idle_timeout_ms,
             daemon: registry.daemon_counts(streams),
             totals,
+            fleet: registry.fleet.status(streams),
         };
         let json = serde_json::to_string(&status).expect("status serialises");
         let key = Keys::new(registry.prefix.as_str()).status();

@@ -14,7 +14,7 @@ use kfml_core::estimator::{Estimator, SampleError};
 use kfml_core::model::Model;
 use kfml_core::monitor::Monitor;
 use kfml_core::wire::BaselineStatus;
-use kfml_core::wire::Estimate;
+use kfml_core::wire::{Checkpoint, Estimate};
 
 use super::baselines::BaselineStore;
 use super::intake::Reason;
@@ -70,6 +70,10 @@ pub struct Counts {
     pub time_resets: u64,
     /// Accepted measurements dropped unestimated at shutdown (drain timeout passed).
     pub dropped: u64,
+    /// Samples replayed unpublished at a takeover (the previous owner had estimated them; they
+    /// rebuild the window). Not in `accepted`.
+    #[serde(default)]
+    pub replayed: u64,
 }
 
 /// Daemon-wide counts, in every status answer.
@@ -140,6 +144,28 @@ impl Totals {
     }
 }
 
+/// A daemon's view of the fleet, in its status (fleet mode only).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FleetStatus {
+    /// The live daemons' Zenoh ids, sorted (this one included).
+    pub members: Vec<String>,
+    /// Streams this daemon owns and has state for.
+    pub owned_streams: usize,
+    /// Times the live set changed since this daemon started.
+    pub ownership_changes: u64,
+    /// Samples of streams other daemons own, dropped unparsed.
+    pub not_owned_samples: u64,
+    /// Streams taken over: new here and owned, rebuilt from a checkpoint and the caches.
+    pub takeovers: u64,
+    /// Samples fetched from the publishers' caches at takeovers.
+    pub recovered_samples: u64,
+    /// Streams given away to another daemon.
+    pub handed_over: u64,
+    /// Takeovers whose cache gets timed out (samples may be missing).
+    #[serde(default)]
+    pub recover_timeouts: u64,
+}
+
 /// The answer to `<prefix>/status`: the daemon as a whole.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DaemonStatus {
@@ -161,6 +187,9 @@ pub struct DaemonStatus {
     pub daemon: DaemonCounts,
     /// Sums over every stream the daemon had.
     pub totals: Totals,
+    /// Fleet mode: the live daemons and this one's share (absent outside fleet mode).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fleet: Option<FleetStatus>,
 }
 
 /// The answer to `<prefix>/<stream>/status`.
@@ -180,6 +209,12 @@ pub struct StreamStatus {
     pub daemon: DaemonCounts,
     /// The last published estimate.
     pub last_estimate: Option<Estimate>,
+    /// Fleet mode: the owning daemon (this one) and its epoch for the stream.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub owner: Option<String>,
+    /// The stream's ownership epoch (fleet mode).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epoch: Option<u64>,
 }
 
 /// Counters and the last estimate (short critical sections only).
@@ -203,7 +238,10 @@ pub(crate) struct Stats {
     pub publish_errors: u64,
     pub time_resets: u64,
     pub dropped: u64,
+    pub replayed: u64,
     pub last_estimate: Option<Estimate>,
+    /// Fleet mode: the owner and epoch, for the status.
+    pub owner: Option<(String, u64)>,
 }
 
 /// A unit of a stream's work, run in order by its worker.
@@ -214,6 +252,16 @@ pub(crate) enum Job {
     Reset(Box<Estimator>),
     /// Learn the baseline anew from the next measurement on.
     Relearn,
+    /// A takeover: the epoch, the `seq` of the first estimate to publish (None: as counted
+    /// here), and the time up to which samples are replayed without publishing.
+    Resume {
+        next_seq: Option<u64>,
+        epoch: u64,
+        silent_until: f64,
+    },
+    /// The stream was given away: put the final checkpoint, then add its counts to the
+    /// daemon's totals.
+    HandOver(Arc<super::registry::Registry>),
 }
 
 /// The queue between the receiver and the workers.
@@ -230,6 +278,18 @@ pub(crate) struct Engine {
     pub monitor: Monitor,
     pub sink: Option<Box<dyn StreamSink>>,
     pub last_publish_error: Option<Instant>,
+    /// Fleet mode: this daemon's id, stamped on every estimate (None outside fleet mode).
+    pub owner: Option<String>,
+    /// The stream's ownership epoch.
+    pub epoch: u64,
+    /// Estimates between two checkpoints (0: none are put).
+    pub checkpoint_every: u64,
+    /// Estimates since the last checkpoint.
+    pub since_checkpoint: u64,
+    /// Samples up to this time are replayed without publishing (a takeover).
+    pub silent_until: f64,
+    /// The `seq` of the next published estimate, set once the replay is over.
+    pub pending_seq: Option<u64>,
 }
 
 /// A stream, shared by the receiver, the workers and the status queryable.
@@ -268,6 +328,12 @@ impl StreamShared {
                 monitor: Monitor::new(estimator),
                 sink: None,
                 last_publish_error: None,
+                owner: None,
+                epoch: 0,
+                checkpoint_every: 0,
+                since_checkpoint: 0,
+                silent_until: f64::NEG_INFINITY,
+                pending_seq: None,
             }),
             stats: Mutex::new(Stats::default()),
             baselines,
@@ -299,7 +365,24 @@ impl StreamShared {
             counts: counts(&s),
             daemon,
             last_estimate: s.last_estimate.clone(),
+            owner: s.owner.as_ref().map(|o| o.0.clone()),
+            epoch: s.owner.as_ref().map(|o| o.1),
         }
+    }
+
+    /// The checkpoint after the last published estimate (none before the first).
+    pub fn checkpoint(&self, engine: &Engine, handed_over: bool) -> Option<Checkpoint> {
+        let s = lock(&self.stats);
+        let e = s.last_estimate.as_ref()?;
+        Some(Checkpoint {
+            stream: self.name.clone(),
+            owner: engine.owner.clone().unwrap_or_default(),
+            epoch: engine.epoch,
+            seq: e.seq,
+            t: e.t,
+            parameters: e.parameters.clone(),
+            handed_over,
+        })
     }
 
     /// The stream's counts.
@@ -351,10 +434,50 @@ impl StreamShared {
                     self.relearn(engine);
                     continue;
                 }
+                Job::Resume {
+                    next_seq,
+                    epoch,
+                    silent_until,
+                } => {
+                    engine.epoch = epoch;
+                    engine.silent_until = silent_until;
+                    engine.pending_seq = next_seq;
+                    continue;
+                }
+                Job::HandOver(registry) => {
+                    if let Some(c) = self.checkpoint(engine, true) {
+                        if let Some(out) = engine.sink.as_mut() {
+                            if let Err(e) = out.checkpoint(&c) {
+                                log_publish_error(&self.name, &mut engine.last_publish_error, &e);
+                            }
+                        }
+                    }
+                    lock(&registry.retired).add(&self.counts());
+                    continue;
+                }
             };
+            if job.t <= engine.silent_until {
+                // Estimated by the previous owner: stepped to rebuild the window, not published.
+                if engine
+                    .monitor
+                    .step(job.t, &job.u, &job.y, false, job.held)
+                    .is_ok()
+                {
+                    let mut s = lock(&self.stats);
+                    s.accepted = s.accepted.saturating_sub(1);
+                    s.replayed += 1;
+                }
+                continue;
+            }
+            // The first estimate after a takeover is fitted, however long it waited.
+            let resumed = engine.silent_until > f64::NEG_INFINITY || engine.pending_seq.is_some();
+            if let Some(next) = engine.pending_seq.take() {
+                engine.monitor.resume_at(next);
+            }
+            engine.silent_until = f64::NEG_INFINITY;
             done += 1;
             let waited = queued.elapsed();
-            let fit = Some(i) == newest || waited < self.catch_up;
+            let fit = Some(i) == newest || waited < self.catch_up || resumed;
             // Behind by `search_defer`: the change-point search waits for a later alarm window
             // (a fleet faulting at once sheds searches before fits, and before latency).
             engine
@@ -365,7 +488,7 @@ impl StreamShared {
             let deferred_before = engine.monitor.estimator().deferred_searches();
             let resets_before = engine.monitor.estimator().window_resets();
             let result = engine.monitor.step(job.t, &job.u, &job.y, fit, job.held);
-            let (estimate, fault_event, learnt) = match result {
+            let (mut estimate, fault_event, learnt) = match result {
                 Ok(out) => (out.estimate, out.fault, out.baseline),
                 Err(e) => {
                     // The receiver checks with the estimator's own rules, so this is a bug.
@@ -376,6 +499,10 @@ impl StreamShared {
                     continue;
                 }
             };
+            if engine.owner.is_some() {
+                estimate.owner = engine.owner.clone();
+                estimate.epoch = Some(engine.epoch);
+            }
             let mut errors = 0;
             if let Some(out) = engine.sink.as_mut() {
                 if let Err(e) = out.estimate(&estimate) {
@@ -424,7 +551,25 @@ impl StreamShared {
             s.inadequate_windows += estimate.adequacy.as_ref().is_some_and(|a| !a.adequate) as u64;
             s.mismatch_windows += (estimate.fault.kind == Some(FaultKind::Mismatch)) as u64;
             s.deferred_searches += estimator.deferred_searches() - deferred_before;
+            if let Some(o) = &engine.owner {
+                s.owner = Some((o.clone(), engine.epoch));
+            }
             s.last_estimate = Some(estimate);
+            drop(s);
+            if engine.checkpoint_every > 0 {
+                engine.since_checkpoint += 1;
+                if engine.since_checkpoint >= engine.checkpoint_every {
+                    engine.since_checkpoint = 0;
+                    if let (Some(c), Some(out)) =
+                        (self.checkpoint(engine, false), engine.sink.as_mut())
+                    {
+                        if let Err(e) = out.checkpoint(&c) {
+                            lock(&self.stats).publish_errors += 1;
+                            log_publish_error(&self.name, &mut engine.last_publish_error, &e);
+                        }
+                    }
+                }
+            }
         }
         done
     }
@@ -455,6 +600,7 @@ fn counts(s: &Stats) -> Counts {
         publish_errors: s.publish_errors,
         time_resets: s.time_resets,
         dropped: s.dropped,
+        replayed: s.replayed,
     }
 }
 

@@ -455,3 +455,66 @@ impl InProcessDaemon {
         self.handle.await.unwrap().unwrap()
     }
 }
+
+/// The zenohd binary: `KFML_ZENOHD`, else `~/.cache/kfml/zenohd/bin/zenohd` (where `.ci/run`
+/// installs it, outside the clone). Missing: a failure under CI (`CI` or `KFML_ZENOHD` set),
+/// else a skip.
+pub fn zenohd() -> Option<PathBuf> {
+    let explicit = std::env::var_os("KFML_ZENOHD").map(PathBuf::from);
+    let path = explicit.clone().unwrap_or_else(|| {
+        let home = std::env::var_os("HOME")
+            .map(PathBuf::from)
+            .unwrap_or_default();
+        home.join(".cache/kfml/zenohd/bin/zenohd")
+    });
+    if path.exists() {
+        return Some(path);
+    }
+    if explicit.is_some() || std::env::var_os("CI").is_some() {
+        panic!(
+            "zenohd not found at {} (.ci/run installs it: cargo install zenohd --version 1.10.2)",
+            path.display()
+        );
+    }
+    eprintln!(
+        "SKIPPED: zenohd not found at {}; run .ci/run or set KFML_ZENOHD",
+        path.display()
+    );
+    None
+}
+
+/// A zenohd child, killed on drop.
+pub struct Router(pub std::process::Child);
+
+impl Router {
+    /// Starts zenohd listening on 127.0.0.1:`port`, no multicast scouting.
+    pub fn start(bin: &PathBuf, port: u16) -> Router {
+        let child = std::process::Command::new(bin)
+            .args(["-l", &format!("tcp/127.0.0.1:{port}")])
+            .arg("--no-multicast-scouting")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("spawn zenohd");
+        Router(child)
+    }
+}
+
+impl Drop for Router {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Waits until something accepts TCP connections on 127.0.0.1:`port`.
+pub async fn wait_listening(port: u16) {
+    let start = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "nothing on {port}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}

@@ -3,7 +3,6 @@
 //! `on_time_reset` policies), and a `zenohd` router killed and restarted under client-mode
 //! sessions. In each, no estimate of an accepted measurement is lost while the daemon is up.
 
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -244,68 +243,6 @@ async fn publisher_restarts() {
         session.close().await.unwrap();
         watcher.close().await.unwrap();
         eprintln!("on_time_reset {policy}: as expected");
-    }
-}
-
-/// The zenohd binary: `KFML_ZENOHD`, else `~/.cache/kfml/zenohd/bin/zenohd` (where `.ci/run`
-/// installs it, outside the clone). Missing: a failure under CI (`CI` or `KFML_ZENOHD` set),
-/// else a skip.
-fn zenohd() -> Option<PathBuf> {
-    let explicit = std::env::var_os("KFML_ZENOHD").map(PathBuf::from);
-    let path = explicit.clone().unwrap_or_else(|| {
-        let home = std::env::var_os("HOME")
-            .map(PathBuf::from)
-            .unwrap_or_default();
-        home.join(".cache/kfml/zenohd/bin/zenohd")
-    });
-    if path.exists() {
-        return Some(path);
-    }
-    if explicit.is_some() || std::env::var_os("CI").is_some() {
-        panic!(
-            "zenohd not found at {} (.ci/run installs it: cargo install zenohd --version 1.10.2)",
-            path.display()
-        );
-    }
-    eprintln!(
-        "SKIPPED: zenohd not found at {}; run .ci/run or set KFML_ZENOHD",
-        path.display()
-    );
-    None
-}
-
-/// A zenohd child, killed on drop.
-struct Router(std::process::Child);
-
-impl Router {
-    fn start(bin: &PathBuf, port: u16) -> Router {
-        let child = std::process::Command::new(bin)
-            .args(["-l", &format!("tcp/127.0.0.1:{port}")])
-            .arg("--no-multicast-scouting")
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .expect("spawn zenohd");
-        Router(child)
-    }
-}
-
-impl Drop for Router {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Waits until something accepts TCP connections on 127.0.0.1:`port`.
-async fn wait_listening(port: u16) {
-    let start = Instant::now();
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "nothing on {port}"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }
 

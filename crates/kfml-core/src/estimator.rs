@@ -735,6 +735,8 @@ impl Estimator {
             adequacy: self.adequacy.as_ref().map(|a| self.adequacy_summary(a)),
             input_held: false,
             baseline: self.baseline_status(),
+            owner: None,
+            epoch: None,
         })
     }
 

@@ -70,6 +70,23 @@ impl Keys {
         self.stream(stream, "baseline/relearn")
     }
 
+    /// `<prefix>/<stream>/checkpoint`: the owner's checkpoint of a stream (`seq`, owner, epoch),
+    /// read by the next owner at a takeover.
+    pub fn checkpoint(&self, stream: &str) -> String {
+        self.stream(stream, "checkpoint")
+    }
+
+    /// `<prefix>/@daemon/<zid>`: a daemon's liveliness token; the live set decides who owns
+    /// which stream.
+    pub fn daemon_token(&self, zid: &str) -> String {
+        format!("{}/@daemon/{zid}", self.prefix)
+    }
+
+    /// `<prefix>/@daemon/*`: every daemon's liveliness token.
+    pub fn daemon_tokens(&self) -> String {
+        format!("{}/@daemon/*", self.prefix)
+    }
+
     /// The stream id of a non-wild key `<prefix>/<stream>/<what>` (`what` may span chunks).
     pub fn stream_of<'k>(&self, key: &'k str, what: &str) -> Option<&'k str> {
         let id = key

@@ -30,7 +30,8 @@ pub struct Output {
 #[derive(Debug, Clone)]
 pub struct Monitor {
     estimator: Estimator,
-    /// Accepted measurements of the stream before the current estimator: added to its `seq`.
+    /// Added to the estimator's own count to give `seq` (modulo 2⁶⁴: after
+    /// [`Monitor::resume_at`] it may stand for a negative offset).
     seq_base: u64,
     /// The last reported decision: (active, deviating parameters, kind); none at the start.
     decision: (bool, Vec<String>, Option<FaultKind>),
@@ -59,7 +60,13 @@ impl Monitor {
 
     /// Number of accepted measurements of the stream, over every restart (the next `seq`).
     pub fn accepted(&self) -> u64 {
-        self.seq_base + self.estimator.accepted()
+        self.seq_base.wrapping_add(self.estimator.accepted())
+    }
+
+    /// Makes the next measurement's `seq` be `next` (a takeover continues the previous
+    /// owner's numbering, after replaying samples it had already estimated).
+    pub fn resume_at(&mut self, next: u64) {
+        self.seq_base = next.wrapping_sub(self.estimator.accepted());
     }
 
     /// Starts the stream over with `fresh` (e.g. its clock went back): `seq` continues, and the
@@ -80,7 +87,7 @@ impl Monitor {
         input_held: bool,
     ) -> Result<Output, SampleError> {
         let mut estimate = self.estimator.step(t, u, y, fit)?;
-        estimate.seq += self.seq_base;
+        estimate.seq = estimate.seq.wrapping_add(self.seq_base);
         estimate.input_held = input_held;
         let fault = self.fault_change(&estimate);
         let baseline = self.estimator.take_learnt();
@@ -240,6 +247,24 @@ mod tests {
         assert_eq!((last.since, last.onset), (Some(10.1), Some(10.0)));
         let [lo, hi] = last.onset_interval.unwrap();
         assert!(lo <= 10.0 && 10.0 <= hi && hi - lo <= 0.2, "{lo} {hi}");
+    }
+
+    #[test]
+    fn resume_at_continues_another_owners_numbering_after_a_replay() {
+        let mut m = monitor();
+        let model = m.estimator().model().clone();
+        let (u, y) = (vec![0.0; model.m()], vec![0.0; model.r()]);
+        // Three replayed samples the previous owner had published as seq 40, 41, 42.
+        for k in 0..3 {
+            m.step(k as f64 * 0.1, &u, &y, false, false).unwrap();
+        }
+        m.resume_at(43);
+        let o = m.step(0.3, &u, &y, false, false).unwrap();
+        assert_eq!(o.estimate.seq, 43);
+        assert_eq!(m.accepted(), 44);
+        // Resuming below the replayed count still numbers from `next`.
+        m.resume_at(1);
+        assert_eq!(m.step(0.4, &u, &y, false, false).unwrap().estimate.seq, 1);
     }
 
     #[test]

@@ -27,6 +27,13 @@ pub trait OutputSink {
         Ok(())
     }
 
+    /// Takes a stream's checkpoint (a daemon in a fleet puts one every few estimates; nothing
+    /// by default).
+    fn checkpoint(&mut self, checkpoint: &crate::wire::Checkpoint) -> Result<(), Self::Error> {
+        let _ = checkpoint;
+        Ok(())
+    }
+
     /// Takes what one measurement gave: its estimate, then its fault event and its learnt
     /// baseline if there are.
     fn output(&mut self, output: &Output) -> Result<(), Self::Error> {

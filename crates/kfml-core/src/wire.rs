@@ -50,6 +50,35 @@ pub struct Estimate {
     /// `learning` (no fault is raised), `learnt` or `file` ([`BaselineStatus`]).
     #[serde(default, skip_serializing_if = "BaselineStatus::is_nominal")]
     pub baseline: BaselineStatus,
+    /// The daemon that published it (its Zenoh id); absent outside a daemon (`kfml fit`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub owner: Option<String>,
+    /// The stream's ownership epoch: one more at every takeover, so that of two estimates with
+    /// the same `seq` (published during a hand-over) the higher epoch is the current owner's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epoch: Option<u64>,
+}
+
+/// A stream's checkpoint, put by its owner on `<prefix>/<stream>/checkpoint` every few
+/// estimates and at a hand-over: where the next owner continues `seq`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// The stream id.
+    pub stream: String,
+    /// The owner that put it (Zenoh id).
+    pub owner: String,
+    /// The owner's epoch for the stream.
+    pub epoch: u64,
+    /// `seq` of the last estimate published before this checkpoint.
+    pub seq: u64,
+    /// Sample time of that estimate.
+    pub t: f64,
+    /// p̂ at that estimate, by parameter name.
+    pub parameters: ByName<f64>,
+    /// Whether the owner gave the stream away (a clean hand-over: nothing after `seq` was
+    /// published by it).
+    #[serde(default)]
+    pub handed_over: bool,
 }
 
 /// Where the decision's reference stands (an estimate's `baseline`).

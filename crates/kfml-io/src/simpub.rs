@@ -22,8 +22,8 @@ use anyhow::{bail, Context, Result};
 use indexmap::IndexMap;
 use tokio::sync::Notify;
 use zenoh::bytes::Encoding;
-use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
+use zenoh_ext::{AdvancedPublisher, AdvancedPublisherBuilderExt, CacheConfig, MissDetectionConfig};
 
 use kfml_core::data::DataSet;
 use kfml_core::discretize::dt_key;
@@ -69,6 +69,13 @@ pub fn simulate_streams(
         .collect()
 }
 
+/// Default [`PublishOptions::cache`]: 20 s at 10 Hz, more than a window, its lead-in and a
+/// takeover.
+pub const DEFAULT_CACHE: usize = 200;
+
+/// How often a cached publisher's heartbeat lets subscribers detect a missed last sample.
+const HEARTBEAT: Duration = Duration::from_millis(500);
+
 /// How to publish.
 #[derive(Debug, Clone)]
 pub struct PublishOptions {
@@ -84,6 +91,10 @@ pub struct PublishOptions {
     pub estimate_timeout: Duration,
     /// Whether to publish the truth.
     pub truth: bool,
+    /// Samples kept per input and measurement key in the zenoh-ext AdvancedPublisher cache,
+    /// with sample-miss detection (0: neither). A daemon that takes a stream over, or restarts,
+    /// rebuilds the stream's window from it.
+    pub cache: usize,
     /// Spread the streams evenly over one sample period (stream i of K at i/K of it) instead
     /// of publishing them all at once: a fleet's robots are not in phase. Paced runs only.
     pub stagger: bool,
@@ -98,6 +109,7 @@ impl Default for PublishOptions {
             match_timeout: Duration::from_secs(10),
             estimate_timeout: Duration::from_secs(10),
             truth: true,
+            cache: DEFAULT_CACHE,
             stagger: false,
         }
     }
@@ -120,12 +132,26 @@ struct StreamPublishers {
     truth: Option<Publisher<'static>>,
 }
 
-async fn declare(session: &zenoh::Session, key: String) -> Result<Publisher<'static>> {
-    session
+/// The publishers of the samples: zenoh-ext AdvancedPublishers, with a cache of `cache`
+/// samples and sample-miss detection when `cache` > 0.
+type Publisher<'a> = AdvancedPublisher<'a>;
+
+async fn declare(
+    session: &zenoh::Session,
+    key: String,
+    cache: usize,
+) -> Result<Publisher<'static>> {
+    let b = session
         .declare_publisher(key.clone())
         .encoding(Encoding::APPLICATION_JSON)
-        .congestion_control(CongestionControl::Block)
-        .await
+        .congestion_control(CongestionControl::Block);
+    let b = if cache > 0 {
+        b.cache(CacheConfig::default().max_samples(cache))
+            .sample_miss_detection(MissDetectionConfig::default().heartbeat(HEARTBEAT))
+    } else {
+        b.advanced()
+    };
+    b.await
         .map_err(anyhow::Error::from_boxed)
         .with_context(|| format!("cannot declare a publisher on {key}"))
 }
@@ -205,13 +231,13 @@ pub async fn publish(
         let key = |what: &str| Keys::new(prefix).stream(&s.name, what);
         pubs.push(StreamPublishers {
             input: if m > 0 {
-                Some(declare(session, key("input")).await?)
+                Some(declare(session, key("input"), opts.cache).await?)
             } else {
                 None
             },
-            measurement: declare(session, key("measurement")).await?,
+            measurement: declare(session, key("measurement"), opts.cache).await?,
             truth: if opts.truth && s.data.x.is_some() && s.data.p.is_some() {
-                Some(declare(session, key("truth")).await?)
+                Some(declare(session, key("truth"), 0).await?)
             } else {
                 None
             },

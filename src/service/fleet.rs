@@ -1,0 +1,367 @@
+//! Fleet mode: several `kfml serve --fleet` share the streams of one prefix over Zenoh, with no
+//! protocol of their own.
+//!
+//! - **Membership**: each daemon declares a liveliness token `<prefix>/@daemon/<zid>`, and
+//!   every daemon watches the set (a liveliness subscriber, after a liveliness get at start).
+//! - **Ownership**: rendezvous hashing ([`owner`]) of the stream id over the live members, so
+//!   that a daemon joining or leaving moves only the streams it gains or loses. A daemon drops
+//!   the samples of the streams it does not own before parsing them.
+//! - **Checkpoints**: an owner puts `<prefix>/<stream>/checkpoint` ([`Checkpoint`]: `seq`, `t`,
+//!   p̂, owner, epoch) every `checkpoint_every` estimates and when it gives the stream away.
+//!   Every daemon keeps the latest checkpoint of every stream ([`CheckpointStore`]) and answers
+//!   gets on them, and a zenohd storage on the same keys keeps them across a restart of the
+//!   whole fleet.
+//! - **Takeover**: a daemon that finds itself the owner of a stream it has no state for (it
+//!   joined, its owner left or died, or it restarted) fetches the stream's recent samples from
+//!   the publisher's zenoh-ext AdvancedPublisher cache (a get on
+//!   `<prefix>/<stream>/{input,measurement}/@adv/pub/**`), replays those up to the checkpoint's
+//!   `t` without publishing (they rebuild the window, so its first estimate is fitted) and
+//!   estimates every later one, continuing `seq` from the checkpoint with the next epoch.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::time::Duration;
+
+use anyhow::Result;
+use tracing::debug;
+use zenoh::query::{ConsolidationMode, QueryTarget, ReplyKeyExpr};
+use zenoh::sample::Sample;
+
+use kfml_core::keys::Keys;
+use kfml_core::wire::Checkpoint;
+
+use super::stream::lock;
+
+/// The rendezvous weight of `member` for `stream`: FNV-1a over both, then a 64-bit finaliser
+/// (splitmix64), the same on every host and build.
+pub fn weight(member: &str, stream: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in member.bytes().chain([0xff]).chain(stream.bytes()) {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h = (h ^ (h >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    h = (h ^ (h >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    h ^ (h >> 31)
+}
+
+/// The owner of `stream` among `members` (highest rendezvous weight, ties to the smaller id);
+/// none when there are no members.
+pub fn owner<'m>(stream: &str, members: &'m [String]) -> Option<&'m str> {
+    members
+        .iter()
+        .max_by(|a, b| {
+            weight(a, stream)
+                .cmp(&weight(b, stream))
+                .then_with(|| b.cmp(a))
+        })
+        .map(String::as_str)
+}
+
+/// The live daemons as this one sees them.
+#[derive(Debug, Clone)]
+pub struct Membership {
+    /// This daemon's Zenoh id.
+    pub me: String,
+    /// The live daemons' ids, sorted, this one included.
+    pub members: Vec<String>,
+    /// Times the set changed.
+    pub changes: u64,
+}
+
+impl Membership {
+    /// A fleet of one: this daemon.
+    pub fn new(me: &str) -> Membership {
+        Membership {
+            me: me.to_string(),
+            members: vec![me.to_string()],
+            changes: 0,
+        }
+    }
+
+    /// Whether this daemon owns `stream`.
+    pub fn owns(&self, stream: &str) -> bool {
+        owner(stream, &self.members) == Some(self.me.as_str())
+    }
+
+    /// Adds (`alive`) or removes a member; whether the set changed. This daemon stays in it.
+    pub fn update(&mut self, zid: &str, alive: bool) -> bool {
+        let pos = self.members.binary_search_by(|m| m.as_str().cmp(zid));
+        let changed = match (alive, pos) {
+            (true, Err(i)) => {
+                self.members.insert(i, zid.to_string());
+                true
+            }
+            (false, Ok(i)) if zid != self.me => {
+                self.members.remove(i);
+                true
+            }
+            _ => false,
+        };
+        self.changes += changed as u64;
+        changed
+    }
+}
+
+/// The latest checkpoint of every stream of the prefix, as put by its owners.
+#[derive(Debug, Default)]
+pub struct CheckpointStore {
+    by_stream: Mutex<HashMap<String, Checkpoint>>,
+}
+
+impl CheckpointStore {
+    /// Keeps `c` unless a later one (higher epoch, or the same epoch and a higher `seq`) is
+    /// already there.
+    pub fn insert(&self, c: Checkpoint) {
+        let mut m = lock(&self.by_stream);
+        let later = m
+            .get(&c.stream)
+            .is_some_and(|old| (old.epoch, old.seq) > (c.epoch, c.seq));
+        if !later {
+            m.insert(c.stream.clone(), c);
+        }
+    }
+
+    /// The latest checkpoint of `stream`.
+    pub fn get(&self, stream: &str) -> Option<Checkpoint> {
+        lock(&self.by_stream).get(stream).cloned()
+    }
+
+    /// The checkpoints whose stream `matches`.
+    pub fn matching(&self, matches: impl Fn(&str) -> bool) -> Vec<Checkpoint> {
+        lock(&self.by_stream)
+            .values()
+            .filter(|c| matches(&c.stream))
+            .cloned()
+            .collect()
+    }
+}
+
+/// What a takeover fetched for one stream.
+#[derive(Debug, Default)]
+pub struct Recovered {
+    /// The stream's latest checkpoint, when any daemon or storage had one.
+    pub checkpoint: Option<Checkpoint>,
+    /// The recent inputs' payloads, oldest first.
+    pub inputs: Vec<Vec<u8>>,
+    /// The recent measurements' payloads, oldest first.
+    pub measurements: Vec<Vec<u8>>,
+    /// Whether both cache gets ended with their final reply (not by the timeout).
+    pub complete: bool,
+    /// How long the fetch took.
+    pub fetch: Duration,
+    /// How long it waited before (the grace, other fetches).
+    pub queued: Duration,
+}
+
+/// Fetches what a takeover of `stream` needs: its checkpoint (from `store`, else a get on
+/// `<prefix>/<stream>/checkpoint`, answered by the other daemons and any storage) and the
+/// newest `max_samples` samples in its publishers' AdvancedPublisher caches (the cache's
+/// `_max` parameter). Each get waits at most `timeout`.
+pub async fn recover(
+    session: &zenoh::Session,
+    prefix: &str,
+    stream: &str,
+    store: &CheckpointStore,
+    timeout: Duration,
+    max_samples: usize,
+) -> Recovered {
+    let keys = Keys::new(prefix);
+    let mut checkpoint = store.get(stream);
+    if checkpoint.is_none() {
+        for s in get(session, &keys.checkpoint(stream), timeout, false)
+            .await
+            .0
+        {
+            match serde_json::from_slice::<Checkpoint>(&s.payload().to_bytes()) {
+                Ok(c)
+                    if checkpoint
+                        .as_ref()
+                        .is_none_or(|b| (c.epoch, c.seq) > (b.epoch, b.seq)) =>
+                {
+                    checkpoint = Some(c)
+                }
+                Ok(_) => {}
+                Err(e) => debug!(stream, "an unreadable checkpoint: {e}"),
+            }
+        }
+    }
+    let cache = |what: &str| {
+        format!(
+            "{}/@adv/pub/**?_max={max_samples}",
+            keys.stream(stream, what)
+        )
+    };
+    let (input_key, measurement_key) = (cache("input"), cache("measurement"));
+    let (inputs, measurements) = tokio::join!(
+        get(session, &input_key, timeout, true),
+        get(session, &measurement_key, timeout, true)
+    );
+    Recovered {
+        checkpoint,
+        complete: inputs.1 && measurements.1,
+        inputs: payloads(inputs.0),
+        measurements: payloads(measurements.0),
+        fetch: Duration::ZERO,
+        queued: Duration::ZERO,
+    }
+}
+
+/// The samples of every reply to a get on `key`, and whether it ended before `timeout` (errors
+/// and timeouts give fewer); `cache`: a get on an AdvancedPublisher cache, whose replies carry
+/// the samples' own keys.
+async fn get(
+    session: &zenoh::Session,
+    key: &str,
+    timeout: Duration,
+    cache: bool,
+) -> (Vec<Sample>, bool) {
+    let start = std::time::Instant::now();
+    let mut get = session
+        .get(key)
+        .target(QueryTarget::All)
+        .consolidation(ConsolidationMode::None)
+        .timeout(timeout);
+    if cache {
+        get = get.accept_replies(ReplyKeyExpr::Any);
+    }
+    let replies = match get.await {
+        Ok(r) => r,
+        Err(e) => {
+            debug!(key, "get failed: {e}");
+            return (vec![], false);
+        }
+    };
+    let mut out = vec![];
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(s) = reply.into_result() {
+            out.push(s);
+        }
+    }
+    (out, start.elapsed() < timeout)
+}
+
+fn payloads(samples: Vec<Sample>) -> Vec<Vec<u8>> {
+    samples
+        .iter()
+        .map(|s| s.payload().to_bytes().into_owned())
+        .collect()
+}
+
+/// The recent samples of a stream another daemon owns, as this daemon received them (its
+/// subscribers get every stream's samples): a takeover after the owner left replays them
+/// instead of asking the publisher's cache.
+#[derive(Debug, Default)]
+pub struct Ring {
+    /// Input payloads, oldest first.
+    pub inputs: std::collections::VecDeque<Vec<u8>>,
+    /// Measurement payloads, oldest first.
+    pub measurements: std::collections::VecDeque<Vec<u8>>,
+}
+
+impl Ring {
+    /// Keeps `payload`, dropping the oldest beyond `cap` samples of its kind.
+    pub fn push(&mut self, measurement: bool, payload: Vec<u8>, cap: usize) {
+        let q = if measurement {
+            &mut self.measurements
+        } else {
+            &mut self.inputs
+        };
+        if q.len() >= cap {
+            q.pop_front();
+        }
+        q.push_back(payload);
+    }
+}
+
+/// The zid in a daemon token's key `<prefix>/@daemon/<zid>`.
+pub fn token_zid(key: &str) -> Option<&str> {
+    key.rsplit_once("/@daemon/").map(|(_, zid)| zid)
+}
+
+/// A checkpoint's JSON.
+pub fn to_json(c: &Checkpoint) -> Result<Vec<u8>> {
+    Ok(serde_json::to_vec(c)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ids(n: usize) -> Vec<String> {
+        (0..n)
+            .map(|i| format!("{:032x}", 0x1234_5678u64 * (i as u64 + 7)))
+            .collect()
+    }
+
+    #[test]
+    fn rendezvous_moves_only_the_streams_of_the_member_that_left() {
+        let three = ids(3);
+        let two = three[..2].to_vec();
+        let streams: Vec<String> = (0..3000).map(|i| format!("robot-{i}")).collect();
+        let mut moved = 0;
+        let mut counts = [0usize; 3];
+        for s in &streams {
+            let before = owner(s, &three).unwrap();
+            let after = owner(s, &two).unwrap();
+            counts[three.iter().position(|m| m == before).unwrap()] += 1;
+            if before != three[2] {
+                // A stream of a member that stayed keeps its owner.
+                assert_eq!(before, after, "{s}");
+            } else {
+                moved += 1;
+            }
+        }
+        assert_eq!(moved, counts[2]);
+        // Balanced within 10 % of a third each.
+        for c in counts {
+            assert!((900..=1100).contains(&c), "{counts:?}");
+        }
+    }
+
+    #[test]
+    fn the_owner_is_the_same_whatever_the_order_of_the_members() {
+        let mut m = ids(4);
+        let a: Vec<_> = (0..100)
+            .map(|i| owner(&format!("s{i}"), &m).unwrap().to_string())
+            .collect();
+        m.reverse();
+        let b: Vec<_> = (0..100)
+            .map(|i| owner(&format!("s{i}"), &m).unwrap().to_string())
+            .collect();
+        assert_eq!(a, b);
+        assert_eq!(owner("s", &[]), None);
+    }
+
+    #[test]
+    fn membership_keeps_itself_and_counts_changes() {
+        let mut m = Membership::new("b");
+        assert!(m.owns("anything"));
+        assert!(m.update("a", true));
+        assert!(!m.update("a", true));
+        assert!(!m.update("b", false), "this daemon stays a member");
+        assert_eq!(m.members, ["a", "b"]);
+        assert!(m.update("a", false));
+        assert_eq!((m.members.len(), m.changes), (1, 2));
+    }
+
+    #[test]
+    fn the_store_keeps_the_latest_checkpoint() {
+        let c = |epoch, seq| Checkpoint {
+            stream: "s".into(),
+            owner: "o".into(),
+            epoch,
+            seq,
+            t: seq as f64,
+            parameters: kfml_core::wire::ByName::new(std::sync::Arc::from(vec![]), vec![]),
+            handed_over: false,
+        };
+        let store = CheckpointStore::default();
+        store.insert(c(0, 10));
+        store.insert(c(0, 5));
+        assert_eq!(store.get("s").unwrap().seq, 10);
+        store.insert(c(1, 3));
+        assert_eq!(store.get("s").unwrap().epoch, 1);
+        assert_eq!(token_zid("kfml/@daemon/abc"), Some("abc"));
+    }
+}

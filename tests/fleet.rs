@@ -1,0 +1,388 @@
+//! Fleet mode over real processes: a zenohd router, three `kfml serve --fleet` in client mode
+//! (1 s lease, `config/fleet-zenoh.json5`) and `sim-publisher --streams 300` with its
+//! AdvancedPublisher cache. One daemon is SIGKILLed, then started again (a new member), then
+//! another one gets SIGTERM. Every measurement of every stream must have an estimate, `seq`
+//! must be contiguous, a duplicate may only come from a hand-over (a different epoch), every
+//! takeover's first estimate is fitted, and once the set settles each stream has one owner.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::process::{Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde::Deserialize;
+
+// Its own test target, so that it runs alone: four Zenoh processes and 300 streams load two
+// cores, and the other integration tests run in parallel threads of their own target.
+#[path = "it/common.rs"]
+mod common;
+
+use common::*;
+
+/// Streams of the run.
+const STREAMS: usize = 300;
+/// Samples per stream (case a: 31.4 s at 10 Hz).
+const SAMPLES: usize = 315;
+
+#[derive(Debug, Clone, Deserialize)]
+struct Fit {
+    #[serde(default)]
+    skipped: bool,
+}
+
+/// The fields of an estimate this test looks at.
+#[derive(Debug, Clone, Deserialize)]
+struct Seen {
+    stream: String,
+    seq: u64,
+    t: f64,
+    owner: Option<String>,
+    epoch: Option<u64>,
+    fit: Option<Fit>,
+}
+
+/// An estimate and when it arrived.
+#[derive(Debug, Clone)]
+struct Arrival {
+    e: Seen,
+    at: Instant,
+}
+
+fn daemon(router: u16) -> DaemonProc {
+    let ep = format!("tcp/127.0.0.1:{router}");
+    let zcfg = repo("config/fleet-zenoh.json5").display().to_string();
+    DaemonProc::spawn_with(
+        router,
+        &["--fleet", "--zenoh-config", &zcfg, "-e", &ep, "--no-smooth"],
+    )
+}
+
+/// The daemons' status replies (one per daemon), as `kfml fleet status` gets them.
+async fn statuses(session: &zenoh::Session) -> Vec<kfml::service::stream::DaemonStatus> {
+    kfml::fleet_cli::statuses(session, "kfml", Duration::from_secs(2))
+        .await
+        .unwrap()
+}
+
+/// Waits until `n` daemons answer and each sees `n` members.
+async fn wait_members(session: &zenoh::Session, n: usize) {
+    let start = Instant::now();
+    loop {
+        let st = statuses(session).await;
+        if st.len() == n
+            && st
+                .iter()
+                .all(|s| s.fleet.as_ref().is_some_and(|f| f.members.len() == n))
+        {
+            return;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "the fleet did not settle at {n}: {:?}",
+            st.iter()
+                .map(|s| s.fleet.as_ref().map(|f| f.members.len()))
+                .collect::<Vec<_>>()
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// For the streams `owner` had just before `at`: how long after `at` each one's first estimate
+/// by another daemon came, and whether it was fitted.
+fn takeovers(
+    by_stream: &HashMap<String, Vec<Arrival>>,
+    owner: &str,
+    at: Instant,
+) -> Vec<(f64, bool)> {
+    let mut out = vec![];
+    for list in by_stream.values() {
+        let last_before = list.iter().rev().find(|a| a.at < at);
+        if last_before.is_none_or(|a| a.e.owner.as_deref() != Some(owner)) {
+            continue;
+        }
+        if let Some(first) = list
+            .iter()
+            .find(|a| a.at >= at && a.e.owner.as_deref() != Some(owner))
+        {
+            let fitted = first.e.fit.as_ref().is_some_and(|f| !f.skipped);
+            out.push((first.at.duration_since(at).as_secs_f64(), fitted));
+        }
+    }
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    out
+}
+
+fn summary(name: &str, t: &[(f64, bool)]) -> (f64, f64) {
+    let p = |q: f64| t[((t.len() - 1) as f64 * q).round() as usize].0;
+    let (med, max) = (p(0.5), p(1.0));
+    let fitted = t.iter().filter(|x| x.1).count();
+    eprintln!(
+        "{name}: {} streams taken over, first estimate after {med:.3} s median, {max:.3} s max; {fitted} fitted",
+        t.len()
+    );
+    (med, max)
+}
+
+/// Writes the daemons' logs under the target directory when dropped (a failure's post-mortem).
+struct LogDump(Mutex<Vec<Arc<Mutex<String>>>>);
+
+impl Drop for LogDump {
+    fn drop(&mut self) {
+        let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("fleet");
+        let _ = std::fs::create_dir_all(&dir);
+        for (i, log) in self.0.lock().unwrap().iter().enumerate() {
+            let _ = std::fs::write(dir.join(format!("daemon-{i}.log")), &*log.lock().unwrap());
+        }
+        eprintln!("daemon logs in {}", dir.display());
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm() {
+    let Some(bin) = zenohd() else {
+        return;
+    };
+    sim_publisher_bin();
+    let port = free_port();
+    let _router = Router::start(&bin, port);
+    wait_listening(port).await;
+    let mut daemons = vec![daemon(port), daemon(port), daemon(port)];
+    let dump = LogDump(Mutex::new(
+        daemons.iter().map(|d| d.stderr.clone()).collect(),
+    ));
+    let watcher = open_mode("client", Some(port), None).await;
+    wait_members(&watcher, 3).await;
+    let zids: Vec<String> = {
+        let mut z: Vec<String> = statuses(&watcher)
+            .await
+            .into_iter()
+            .map(|s| s.zid)
+            .collect();
+        z.sort();
+        z
+    };
+
+    let got: Arc<Mutex<Vec<Arrival>>> = Arc::default();
+    let sink = got.clone();
+    let _sub = watcher
+        .declare_subscriber("kfml/*/estimate")
+        .callback(move |s| {
+            let e: Seen = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
+            sink.lock().unwrap().push(Arrival {
+                e,
+                at: Instant::now(),
+            });
+        })
+        .await
+        .unwrap();
+
+    let sim = Command::new(sim_publisher_bin())
+        .arg("--scenario")
+        .arg(repo("config/scenarios/case-a.json"))
+        .args([
+            "--streams",
+            &STREAMS.to_string(),
+            "--speed",
+            "1",
+            "--stagger",
+        ])
+        .args(["--no-truth", "--wait", "20"])
+        .args(["-m", "client", "-e", &format!("tcp/127.0.0.1:{port}")])
+        .arg("--no-multicast-scouting")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn sim-publisher");
+    // The first estimates mean the run is under way.
+    let start = Instant::now();
+    while got.lock().unwrap().len() < STREAMS {
+        assert!(start.elapsed() < Duration::from_secs(30), "no estimates");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let t0 = Instant::now();
+    let at = |s: f64| t0 + Duration::from_secs_f64(s);
+
+    // 1. SIGKILL the first daemon 6 s in.
+    tokio::time::sleep_until(at(6.0).into()).await;
+    let before_kill: HashSet<String> = statuses(&watcher)
+        .await
+        .into_iter()
+        .map(|s| s.zid)
+        .collect();
+    daemons[0].sigkill();
+    let kill_at = Instant::now();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    wait_members(&watcher, 2).await;
+    let after_kill: HashSet<String> = statuses(&watcher)
+        .await
+        .into_iter()
+        .map(|s| s.zid)
+        .collect();
+    let killed = before_kill
+        .difference(&after_kill)
+        .next()
+        .expect("one daemon gone")
+        .clone();
+    assert!(zids.contains(&killed));
+
+    // 2. Start it again 12 s in: a new member, which takes its share back.
+    tokio::time::sleep_until(at(12.0).into()).await;
+    let _retired = std::mem::replace(&mut daemons[0], daemon(port));
+    dump.0.lock().unwrap().push(daemons[0].stderr.clone());
+    wait_members(&watcher, 3).await;
+
+    // 3. SIGTERM the second daemon 20 s in: a clean hand-over.
+    tokio::time::sleep_until(at(20.0).into()).await;
+    let before_term: HashSet<String> = statuses(&watcher)
+        .await
+        .into_iter()
+        .map(|s| s.zid)
+        .collect();
+    daemons[1].sigterm();
+    let term_at = Instant::now();
+    let status = daemons[1].wait_exit(Duration::from_secs(5));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "SIGTERM exit: {status:?}"
+    );
+    wait_members(&watcher, 2).await;
+    let after_term: HashSet<String> = statuses(&watcher)
+        .await
+        .into_iter()
+        .map(|s| s.zid)
+        .collect();
+    let termed = before_term
+        .difference(&after_term)
+        .next()
+        .expect("one daemon gone")
+        .clone();
+
+    let out = tokio::task::spawn_blocking(move || sim.wait_with_output())
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "sim-publisher: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Until the estimates stop coming (a loaded host may still be catching up).
+    let mut last = (got.lock().unwrap().len(), Instant::now());
+    while last.1.elapsed() < Duration::from_secs(2) && t0.elapsed() < Duration::from_secs(90) {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let n = got.lock().unwrap().len();
+        if n != last.0 {
+            last = (n, Instant::now());
+        }
+    }
+    let settled = statuses(&watcher).await;
+    let table = Command::new(kfml_bin())
+        .args([
+            "fleet",
+            "status",
+            "-m",
+            "client",
+            "-e",
+            &format!("tcp/127.0.0.1:{port}"),
+        ])
+        .arg("--no-multicast-scouting")
+        .output()
+        .expect("run kfml fleet status");
+    let table = String::from_utf8_lossy(&table.stdout).to_string();
+    eprintln!("{table}");
+    assert!(
+        table.contains(&format!("2 daemons, {STREAMS} streams")),
+        "kfml fleet status: {table}"
+    );
+
+    let all = got.lock().unwrap().clone();
+    let mut by_stream: HashMap<String, Vec<Arrival>> = HashMap::new();
+    for a in all {
+        by_stream.entry(a.e.stream.clone()).or_default().push(a);
+    }
+    assert_eq!(by_stream.len(), STREAMS, "streams with estimates");
+    let mut duplicates = 0;
+    let mut missing = vec![];
+    for (stream, list) in &by_stream {
+        let mut by_seq: BTreeMap<u64, Vec<&Seen>> = BTreeMap::new();
+        for a in list {
+            by_seq.entry(a.e.seq).or_default().push(&a.e);
+        }
+        // seq contiguous 0 … SAMPLES−1, one measurement each.
+        let seqs: Vec<u64> = by_seq.keys().copied().collect();
+        if seqs != (0..SAMPLES as u64).collect::<Vec<_>>() {
+            missing.push(format!(
+                "{stream}: {} seqs, first {:?}, last {:?}, gaps {:?}",
+                seqs.len(),
+                seqs.first(),
+                seqs.last(),
+                seqs.windows(2)
+                    .filter(|w| w[1] != w[0] + 1)
+                    .take(3)
+                    .collect::<Vec<_>>()
+            ));
+            continue;
+        }
+        for (seq, es) in &by_seq {
+            let times: HashSet<u64> = es.iter().map(|e| e.t.to_bits()).collect();
+            assert_eq!(times.len(), 1, "{stream} seq {seq}: different t {es:?}");
+            if es.len() > 1 {
+                duplicates += es.len() - 1;
+                let epochs: HashSet<(Option<&str>, Option<u64>)> =
+                    es.iter().map(|e| (e.owner.as_deref(), e.epoch)).collect();
+                assert_eq!(
+                    epochs.len(),
+                    es.len(),
+                    "{stream} seq {seq}: a duplicate from the same owner and epoch {es:?}"
+                );
+            }
+        }
+        // Settled: one owner over the last 3 s of samples.
+        let late: HashSet<&str> = list
+            .iter()
+            .filter(|a| a.e.seq + 30 >= SAMPLES as u64)
+            .filter_map(|a| a.e.owner.as_deref())
+            .collect();
+        assert_eq!(late.len(), 1, "{stream}: owners at the end {late:?}");
+    }
+    assert!(
+        missing.is_empty(),
+        "{} streams not contiguous: {:?}",
+        missing.len(),
+        &missing[..missing.len().min(5)]
+    );
+    eprintln!("duplicates (marked by epoch): {duplicates}");
+
+    let kill = takeovers(&by_stream, &killed, kill_at);
+    let term = takeovers(&by_stream, &termed, term_at);
+    assert!(!kill.is_empty() && !term.is_empty());
+    let (_, kill_max) = summary("SIGKILL", &kill);
+    let (_, term_max) = summary("SIGTERM", &term);
+    assert!(
+        kill.iter().all(|x| x.1),
+        "a takeover after SIGKILL began unfitted"
+    );
+    assert!(
+        term.iter().all(|x| x.1),
+        "a takeover after SIGTERM began unfitted"
+    );
+    assert!(
+        kill_max < 3.0,
+        "takeover after SIGKILL took {kill_max:.2} s"
+    );
+    assert!(
+        term_max < 1.0,
+        "takeover after SIGTERM took {term_max:.2} s"
+    );
+    let owned: usize = settled
+        .iter()
+        .map(|s| s.fleet.as_ref().map_or(0, |f| f.owned_streams))
+        .sum();
+    assert_eq!(owned, STREAMS, "streams owned once the set settled");
+    let recovered: u64 = settled
+        .iter()
+        .map(|s| s.fleet.as_ref().map_or(0, |f| f.recovered_samples))
+        .sum();
+    eprintln!("samples fetched from the publishers' caches by the live daemons: {recovered}");
+    drop(daemons);
+}
