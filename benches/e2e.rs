@@ -432,6 +432,12 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
         .arg(scen)
         .args(["--streams", &k.to_string(), "--speed", "1", "--no-truth"])
         .args(stagger.then_some("--stagger"))
+        // Plain publishers, as before the fleet's caches (`KFML_E2E_SIM_CACHE=200` measures
+        // the AdvancedPublisher cache and miss detection too).
+        .args([
+            "--cache",
+            &std::env::var("KFML_E2E_SIM_CACHE").unwrap_or_else(|_| "0".into()),
+        ])
         .args(["-e", &format!("tcp/127.0.0.1:{port}")])
         .args([
             "-e",
