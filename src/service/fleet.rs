@@ -156,15 +156,14 @@ pub struct Recovered {
 
 /// Fetches what a takeover of `stream` needs: its checkpoint (from `store`, else a get on
 /// `<prefix>/<stream>/checkpoint`, answered by the other daemons and any storage) and the
-/// newest `max_samples` samples in its publishers' AdvancedPublisher caches (the cache's
-/// `_max` parameter). Each get waits at most `timeout`.
+/// samples in its publishers' AdvancedPublisher caches (all of them: a takeover that comes late
+/// needs more than a span). Each get waits at most `timeout`.
 pub async fn recover(
     session: &zenoh::Session,
     prefix: &str,
     stream: &str,
     store: &CheckpointStore,
     timeout: Duration,
-    max_samples: usize,
 ) -> Recovered {
     let keys = Keys::new(prefix);
     let mut checkpoint = store.get(stream);
@@ -186,12 +185,7 @@ pub async fn recover(
             }
         }
     }
-    let cache = |what: &str| {
-        format!(
-            "{}/@adv/pub/**?_max={max_samples}",
-            keys.stream(stream, what)
-        )
-    };
+    let cache = |what: &str| format!("{}/@adv/pub/**", keys.stream(stream, what));
     let (input_key, measurement_key) = (cache("input"), cache("measurement"));
     let (inputs, measurements) = tokio::join!(
         get(session, &input_key, timeout, true),

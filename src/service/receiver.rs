@@ -252,16 +252,24 @@ impl Receiver {
         if let Some(s) = self.streams.get_mut(id) {
             s.recovering = Some(Vec::new());
         }
-        // The samples this daemon kept while another owned the stream: enough for a fitted
-        // first estimate, they spare the publisher's cache.
+        // The samples this daemon kept while another owned the stream spare the publisher's
+        // cache when they reach back past the checkpoint by a whole span of the first fit:
+        // nothing after it is missing, and the first estimate is fitted.
         let est = &self.config.estimator;
-        let ring = self
-            .others
-            .remove(id)
-            .filter(|r| r.measurements.len() > est.window + est.lead_in_len());
+        let span = est.window + est.lead_in_len();
+        let checkpoint_t = f.checkpoints.get(id).map(|c| c.t);
+        let ring = self.others.remove(id).filter(|r| {
+            let Some(c) = checkpoint_t else { return false };
+            let before = r
+                .measurements
+                .iter()
+                .filter_map(|p| self.parse_payload(Kind::Measurement, p).ok())
+                .take_while(|p| p.t() <= c)
+                .count();
+            before >= span
+        });
         let (session, store, timeout) =
             (f.session.clone(), f.checkpoints.clone(), f.recover_timeout);
-        let max_samples = self.replay_len();
         let (receiver, prefix, id) = (
             f.receiver.clone(),
             self.registry.prefix.clone(),
@@ -304,7 +312,7 @@ impl Receiver {
             }
             let _permit = permits.acquire().await;
             let queued = started.elapsed();
-            let mut rec = recover(&session, &prefix, &id, &store, timeout, max_samples).await;
+            let mut rec = recover(&session, &prefix, &id, &store, timeout).await;
             // A stream with a checkpoint has cached samples: none means the get found no route
             // (this daemon's link is down for the moment); retry until the timeout.
             while rec.checkpoint.is_some()
@@ -312,7 +320,7 @@ impl Receiver {
                 && started.elapsed() < timeout
             {
                 tokio::time::sleep(Duration::from_millis(100)).await;
-                rec = recover(&session, &prefix, &id, &store, timeout, max_samples).await;
+                rec = recover(&session, &prefix, &id, &store, timeout).await;
                 rec.complete &= started.elapsed() < timeout;
             }
             if rec.checkpoint.is_some() && rec.measurements.is_empty() {
@@ -326,8 +334,8 @@ impl Receiver {
         });
     }
 
-    /// Samples of each kind a takeover replays at most: the span of the first fit, plus what
-    /// came since the checkpoint and during the takeover.
+    /// Samples of each kind kept of a stream another daemon owns: the span of the first fit,
+    /// plus what comes between two checkpoints and during a takeover.
     pub(super) fn replay_len(&self) -> usize {
         let est = &self.config.estimator;
         let every = self
