@@ -68,6 +68,10 @@ pub struct DemoArgs {
     /// Print no per-second lines, only the summary.
     #[arg(long, short = 'q')]
     pub quiet: bool,
+    /// Also serve `kfml dashboard` on ADDR (127.0.0.1:8080 if no value is given); it stays up
+    /// after the run until SIGINT/SIGTERM (watch the run live with --speed 1).
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8080")]
+    pub dashboard: Option<std::net::SocketAddr>,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub estimator: EstimatorSettings,
@@ -94,6 +98,8 @@ pub struct DemoOptions {
     pub out: PathBuf,
     /// Print per-second lines.
     pub verbose: bool,
+    /// Serve the dashboard on this address.
+    pub dashboard: Option<std::net::SocketAddr>,
     /// The daemon's estimator settings.
     pub estimator: EstimatorConfig,
 }
@@ -137,6 +143,7 @@ impl DemoArgs {
             in_flight,
             out: self.out.clone(),
             verbose: !self.quiet,
+            dashboard: self.dashboard,
             estimator,
         })
     }
@@ -289,7 +296,25 @@ pub async fn run(opts: DemoOptions) -> Result<DemoSummary> {
         let _ = stop_rx.await;
     }));
 
-    let session = zenoh::open(ZenohArgs::loopback(None, Some(port)).to_config()?)
+    // The dashboard listens too, and the simulator connects to it: peers do not forward each
+    // other's samples, and the dashboard needs the measurements beside the daemon's estimates.
+    let mut sim_zenoh = ZenohArgs::loopback(None, Some(port));
+    let dashboard =
+        match opts.dashboard {
+            Some(addr) => {
+                let dport = free_local_port()?;
+                sim_zenoh.connect.push(format!("tcp/127.0.0.1:{dport}"));
+                let zenoh = ZenohArgs::loopback(Some(dport), Some(port)).to_config()?;
+                let d = crate::dashboard::Dashboard::start(
+                    crate::dashboard::DashboardOptions::new(zenoh, addr, Some(model.clone())),
+                )
+                .await?;
+                println!("dashboard: http://{}/", d.addr());
+                Some(d)
+            }
+            None => None,
+        };
+    let session = zenoh::open(sim_zenoh.to_config()?)
         .await
         .map_err(anyhow::Error::from_boxed)
         .context("cannot open the simulator's Zenoh session")?;
@@ -414,6 +439,14 @@ pub async fn run(opts: DemoOptions) -> Result<DemoSummary> {
         .map(|f| f.path.display().to_string())
         .collect();
     println!("figures: {}", svgs.join(", "));
+    if let Some(d) = dashboard {
+        println!(
+            "dashboard: still serving http://{}/ (SIGINT/SIGTERM stops it)",
+            d.addr()
+        );
+        kfml_io::shutdown_signal().await;
+        d.stop().await?;
+    }
     Ok(summary)
 }
 

@@ -14,7 +14,7 @@
 //! - `kfml` (this crate): [`cli`] and [`config`] (flags and the daemon's
 //!   config file), [`service`] (the daemon: intake, input pairing, fit workers, publishing,
 //!   status), [`calibrate`] (`kfml calibrate`, `kfml baseline`: baselines offline and from a
-//!   daemon), [`demo`], [`eval`], [`check`] (`kfml check`: a model file's matrices and
+//!   daemon), [`dashboard`] (`kfml dashboard`: the fleet in a browser), [`demo`], [`eval`], [`check`] (`kfml check`: a model file's matrices and
 //!   discretisation), [`report`] (`kfml report`: SVG figures of a run) and the `kfml` binary.
 //! - `sim-publisher`: the companion publisher, over `kfml-core` and `kfml-io`.
 //!
@@ -28,6 +28,7 @@ pub mod calibrate;
 pub mod check;
 pub mod cli;
 pub mod config;
+pub mod dashboard;
 pub mod demo;
 pub mod eval;
 pub mod report;

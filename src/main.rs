@@ -94,6 +94,9 @@ enum Command {
     },
     /// Ask a running daemon for a stream's baseline, or to relearn it (a Zenoh client).
     Baseline(kfml::calibrate::BaselineArgs),
+    /// The fleet live in a browser: a Zenoh client of the daemon's estimates and faults that
+    /// serves a web page (--http 127.0.0.1:8080) until SIGINT/SIGTERM.
+    Dashboard(Box<kfml::dashboard::DashboardArgs>),
     /// Validate a model file; print its dimensions and matrices at the nominal parameters and
     /// its exact discretisation at --dt.
     Check(kfml::check::CheckArgs),
@@ -197,6 +200,13 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let (key, client) = usage(args.key())?;
             block_on(async move {
                 kfml::calibrate::query(key, client).await?;
+                Ok(())
+            })
+        }
+        Command::Dashboard(args) => {
+            let opts = usage(args.options())?;
+            block_on(async move {
+                kfml::dashboard::run(opts, kfml_io::shutdown_signal()).await?;
                 Ok(())
             })
         }
