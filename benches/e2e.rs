@@ -28,6 +28,14 @@
 //! CPU share and peak RSS (VmHWM) and the publisher's CPU share, the change-point searches the
 //! daemon deferred, and how long after case a's fault the sampled streams named θ and σ.
 //!
+//! `dashboard`: `kfml dashboard --model …` as a child process fed by this process, which plays
+//! a daemon and its robots: K streams (`--streams K`, default 1000) at 10 Hz, spread over the
+//! sample period, each step an input, a measurement and the estimate the estimator made of case
+//! a's simulated data (≈ 3.3 kB with its smoothed window) — the daemon itself is out of the
+//! budget. Two Server-Sent Events clients read the fleet view's and one stream view's push
+//! channels, as a page would. Prints the dashboard's CPU share after a 10 s warm-up and its RSS,
+//! and the latency from an estimate's `put` to its arrival in each push channel.
+//!
 //! `KFML_E2E_DAEMON_ARGS` adds flags to every daemon started (to compare settings, e.g.
 //! `KFML_E2E_DAEMON_ARGS="--search-defer-ms 20"`).
 
@@ -662,12 +670,267 @@ fn main() {
                 echo(port).await
             }
             Some("capacity") => capacity(&ks, seconds.unwrap_or(15.0), stagger).await,
+            Some("dashboard") => {
+                let k = flag("--streams").map_or(1000, |s| s.parse().expect("--streams K"));
+                dashboard(k, seconds.unwrap_or(90.0)).await
+            }
             None => {
                 latency(seconds.unwrap_or(31.4), true).await;
                 latency(seconds.unwrap_or(31.4), false).await;
                 capacity(&ks, seconds.unwrap_or(15.0), stagger).await;
             }
-            Some(other) => panic!("unknown benchmark {other}: latency, floor or capacity"),
+            Some(other) => {
+                panic!("unknown benchmark {other}: latency, floor, capacity or dashboard")
+            }
         }
     });
+}
+
+/// Wall clock, ms since the epoch (the dashboard's child process and this one share it).
+fn wall_ms() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64()
+        * 1e3
+}
+
+/// One step of the synthetic fleet: the payloads of every key, the estimate's split around its
+/// stream id.
+struct Step {
+    input: String,
+    measurement: String,
+    estimate: (String, String),
+}
+
+/// Case a's estimates over `seconds` (one stream, seed 1) as payload templates.
+fn synthetic_steps(seconds: f64) -> Vec<Step> {
+    const MARK: &str = "STREAM-ID-MARK";
+    let (sc, model) = kfml_io::files::load_scenario(&scenario_file(seconds)).unwrap();
+    let data = simulate(&model, &sc, 1).unwrap();
+    let cfg = kfml::config::ConfigFile::load(&repo("config/kfml.json"))
+        .unwrap()
+        .estimator
+        .apply(kfml_core::estimator::EstimatorConfig::default());
+    let (m, r) = (model.m(), model.r());
+    let mut est = kfml_core::estimator::Estimator::new(MARK, model.clone(), cfg);
+    (0..data.len())
+        .map(|k| {
+            let (t, u, y) = (
+                data.t[k],
+                &data.u[k * m..(k + 1) * m],
+                &data.y[k * r..(k + 1) * r],
+            );
+            let e = est.step(t, u, y, true).unwrap();
+            let json = serde_json::to_string(&e).unwrap();
+            let (a, b) = json.split_once(MARK).unwrap();
+            Step {
+                input: serde_json::to_string(&kfml_core::wire::InputSample { t, u: u.to_vec() })
+                    .unwrap(),
+                measurement: serde_json::to_string(&MeasurementSample {
+                    t,
+                    y: y.to_vec(),
+                    u: None,
+                })
+                .unwrap(),
+                estimate: (a.to_string(), b.to_string()),
+            }
+        })
+        .collect()
+}
+
+/// Reads a Server-Sent Events stream of the dashboard (HTTP/1.0: the body is the stream, no
+/// chunking) and hands each `data:` payload to `take` with the wall time it arrived.
+fn sse_reader(
+    port: u16,
+    path: &str,
+    mut take: impl FnMut(serde_json::Value, f64) + Send + 'static,
+) -> std::thread::JoinHandle<()> {
+    use std::io::{BufRead, Write};
+    let path = path.to_string();
+    std::thread::spawn(move || {
+        let mut tcp = std::net::TcpStream::connect(("127.0.0.1", port)).expect("connect");
+        write!(tcp, "GET {path} HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n").unwrap();
+        for line in std::io::BufReader::new(tcp).lines() {
+            let Ok(line) = line else { return };
+            if let Some(data) = line.strip_prefix("data: ") {
+                let at = wall_ms();
+                if let Ok(v) = serde_json::from_str(data) {
+                    take(v, at);
+                }
+            }
+        }
+    })
+}
+
+fn resident_mb(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+async fn dashboard(k: usize, seconds: f64) {
+    let steps = Arc::new(synthetic_steps(seconds));
+    let zport = free_local_port().unwrap();
+    let http = free_local_port().unwrap();
+    let mut child = Command::new(kfml_bin())
+        .args([
+            "dashboard",
+            "--http",
+            &format!("127.0.0.1:{http}"),
+            "--model",
+        ])
+        .arg(repo("config/models/robot-joint.json"))
+        .args(["-l", &format!("tcp/127.0.0.1:{zport}")])
+        .arg("--no-multicast-scouting")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn kfml dashboard");
+    let pid = child.id();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let cfg = ZenohArgs::loopback(None, Some(zport)).to_config().unwrap();
+    let session = zenoh::open(cfg).await.expect("open zenoh session");
+    wait_connected(&session).await;
+
+    let ids: Vec<String> = (0..k).map(|i| format!("robot-{i}")).collect();
+    let mut pubs = Vec::with_capacity(k);
+    for id in &ids {
+        let mut three = Vec::with_capacity(3);
+        for what in ["input", "measurement", "estimate"] {
+            three.push(
+                session
+                    .declare_publisher(format!("kfml/{id}/{what}"))
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .congestion_control(CongestionControl::Block)
+                    .await
+                    .unwrap(),
+            );
+        }
+        pubs.push(three);
+    }
+    // Wall time of each (stream, seq) estimate's put.
+    let put_at: Arc<Mutex<Vec<Vec<f64>>>> =
+        Arc::new(Mutex::new(vec![vec![f64::NAN; steps.len()]; k]));
+    let index: Arc<HashMap<String, usize>> = Arc::new(
+        ids.iter()
+            .enumerate()
+            .map(|(i, s)| (s.clone(), i))
+            .collect(),
+    );
+    let warmup_ms = wall_ms() + 10_000.0;
+    let fleet_lat = Arc::new(Mutex::new(Vec::new()));
+    let stream_lat = Arc::new(Mutex::new(Vec::new()));
+    let batches = Arc::new(Mutex::new((0usize, 0usize, 0usize)));
+    {
+        let (put_at, index, lat, batches) = (
+            put_at.clone(),
+            index.clone(),
+            fleet_lat.clone(),
+            batches.clone(),
+        );
+        sse_reader(http, "/api/fleet/events", move |v, at| {
+            let rows = v["rows"].as_array().cloned().unwrap_or_default();
+            let mut b = batches.lock().unwrap();
+            b.0 += 1;
+            b.1 += rows.len();
+            b.2 = b.2.max(rows.len());
+            let put = put_at.lock().unwrap();
+            for r in rows {
+                let (Some(i), Some(seq)) = (
+                    r["id"].as_str().and_then(|id| index.get(id)),
+                    r["seq"].as_u64(),
+                ) else {
+                    continue;
+                };
+                let p = put[*i][seq as usize];
+                if at > warmup_ms && p.is_finite() {
+                    lat.lock().unwrap().push(at - p);
+                }
+            }
+        });
+    }
+    {
+        let (put_at, lat) = (put_at.clone(), stream_lat.clone());
+        sse_reader(http, "/api/stream/robot-1/events", move |v, at| {
+            if v["full"].as_bool() != Some(false) {
+                return;
+            }
+            let put = put_at.lock().unwrap();
+            for t in v["points"]["t"].as_array().into_iter().flatten() {
+                let seq = (t.as_f64().unwrap() * 10.0).round() as usize;
+                let p = put.get(1).and_then(|s| s.get(seq)).copied();
+                if let Some(p) = p.filter(|p| p.is_finite() && at > warmup_ms) {
+                    lat.lock().unwrap().push(at - p);
+                }
+            }
+        });
+    }
+
+    println!(
+        "dashboard: {k} streams at 10 Hz for {seconds} s (input, measurement, estimate of {} B \
+         per step and stream), staggered over the 100 ms period",
+        steps[0].estimate.0.len() + steps[0].estimate.1.len() + 8
+    );
+    let start = Instant::now();
+    let mut cpu_mark = None;
+    let slots = 100usize; // 1 ms slots of the 100 ms period
+    for (seq, step) in steps.iter().enumerate() {
+        for slot in 0..slots {
+            let due = start + Duration::from_micros((seq * 100_000 + slot * 1000) as u64);
+            tokio::time::sleep_until(due.into()).await;
+            for i in (slot..k).step_by(slots) {
+                let [input, meas, est] = pubs[i].as_slice() else {
+                    unreachable!()
+                };
+                input.put(step.input.clone()).await.unwrap();
+                meas.put(step.measurement.clone()).await.unwrap();
+                let payload = format!("{}{}{}", step.estimate.0, ids[i], step.estimate.1);
+                put_at.lock().unwrap()[i][seq] = wall_ms();
+                est.put(payload).await.unwrap();
+            }
+        }
+        if cpu_mark.is_none() && wall_ms() >= warmup_ms {
+            cpu_mark = Some((Instant::now(), cpu_seconds(pid)));
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (t0, c0) = cpu_mark.expect("the run is longer than the warm-up");
+    let share = (cpu_seconds(pid) - c0) / t0.elapsed().as_secs_f64();
+    let (rss, hwm) = (resident_mb(pid), peak_rss_mb(pid));
+    let behind = start.elapsed().as_secs_f64() - seconds;
+    let b = *batches.lock().unwrap();
+    println!(
+        "dashboard CPU {:.1} % of a core (after the 10 s warm-up), RSS {rss:.1} MB, peak {hwm:.1} MB; \
+         the publisher ended {behind:.2} s behind its schedule",
+        100.0 * share
+    );
+    println!(
+        "fleet push channel: {} batches, {:.0} rows per batch on average, at most {}",
+        b.0,
+        b.1 as f64 / b.0.max(1) as f64,
+        b.2
+    );
+    println!(
+        "{}",
+        summary(
+            "estimate put → fleet push channel",
+            fleet_lat.lock().unwrap().clone()
+        )
+    );
+    println!(
+        "{}",
+        summary(
+            "estimate put → stream view push channel (robot-1)",
+            stream_lat.lock().unwrap().clone()
+        )
+    );
+    let _ = child.kill();
+    let _ = child.wait();
+    drop(pubs);
+    let _ = session.close().await;
 }

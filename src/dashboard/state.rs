@@ -173,6 +173,22 @@ pub struct Row {
     pub w: f64,
     /// Estimates per second over the last rate period.
     pub rate: f64,
+    /// The last estimate with an active fault: a fault raised and cleared between two pushes
+    /// still reaches the page.
+    pub last_fault: Option<LastFault>,
+}
+
+/// The last estimate of a stream with an active fault.
+#[derive(Debug, Clone, Serialize)]
+pub struct LastFault {
+    /// Its sample time.
+    pub t: f64,
+    /// When it was received, ms since the epoch.
+    pub w: f64,
+    /// `parameter` or `mismatch`.
+    pub fault: &'static str,
+    /// The named parameters.
+    pub fp: Vec<String>,
 }
 
 /// A fault event as kept and shown: the wire event and the wall time it was received.
@@ -620,6 +636,7 @@ impl Fleet {
                     adequate: None,
                     w,
                     rate: 0.0,
+                    last_fault: None,
                 },
                 version,
                 count: 0,
@@ -704,6 +721,14 @@ impl Fleet {
             stream.reference = None;
         }
         let row = &mut stream.row;
+        if fault != "none" {
+            row.last_fault = Some(LastFault {
+                t: e.t,
+                w,
+                fault,
+                fp: e.fault.parameters.clone(),
+            });
+        }
         row.t = e.t;
         row.seq = e.seq;
         row.p = p;
@@ -921,6 +946,14 @@ mod tests {
             ("parameter", &["theta".to_string()][..])
         );
         assert_eq!((r.since, r.onset, r.w), (Some(10.0), Some(9.95), 2.0));
+        // A fault that clears before the next push is still in the row.
+        f.estimate(estimate("r1", 0.3, 2, 1.5, NONE), 4.0);
+        let (rows, v) = f.rows_since(0);
+        let last = rows[0].last_fault.as_ref().unwrap();
+        assert_eq!(
+            (rows[0].fault, last.t, last.w, last.fault),
+            ("none", 0.2, 2.0, "parameter")
+        );
         // Nothing changed since: no row; a duplicate seq changes nothing.
         assert!(f.rows_since(v).0.is_empty());
         f.estimate(estimate("r1", 0.2, 1, 9.0, NONE), 3.0);

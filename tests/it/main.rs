@@ -6,6 +6,7 @@
 mod accuracy;
 mod cli;
 mod common;
+mod dashboard;
 mod dc_motor;
 mod fit_cli;
 mod intake_props;

@@ -29,6 +29,21 @@
   function badge(fault, fp) {
     return el('span', 'badge ' + fault, faultText(fault, fp));
   }
+  // A fault that cleared within this many seconds is still shown (as cleared): one raised and
+  // cleared between two pushes would otherwise never be seen.
+  const RECENT_FAULT_S = 30;
+  // The state a row shows: the stream's fault, else `cleared` for a recent one, else `none`.
+  function shownFault(r) {
+    if (r.fault !== 'none') return r.fault;
+    if (r.last_fault && (serverNow() - r.last_fault.w) / 1000 < RECENT_FAULT_S) return 'cleared';
+    return 'none';
+  }
+  function rowBadge(r, shown) {
+    if (shown !== 'cleared') return badge(r.fault, r.fp);
+    const lf = r.last_fault;
+    const what = lf.fault === 'mismatch' ? 'mismatch' : lf.fp.length ? lf.fp.join(', ') : 'fault';
+    return el('span', 'badge cleared', `cleared: ${what} at t = ${fmt(lf.t, 5)}`);
+  }
 
   // One push channel at a time: the view's.
   function connect(url, onMessage) {
@@ -65,13 +80,15 @@
 
   function matches(r, q) {
     if (!q) return true;
-    const text = [r.id, r.fault, r.baseline, faultText(r.fault, r.fp), r.names.join(' ')].join(' ').toLowerCase();
+    const text = [r.id, shownFault(r), r.baseline, faultText(r.fault, r.fp), r.names.join(' ')].join(' ').toLowerCase();
     return q.split(/\s+/).every((w) => text.includes(w));
   }
 
   function fillRow(tr, r) {
     const c = tr.cells;
-    tr.dataset.fault = r.fault;
+    const shown = shownFault(r);
+    tr._shown = shown;
+    tr.dataset.fault = shown;
     tr.dataset.seq = String(r.seq);
     const params = c[1];
     params.textContent = '';
@@ -80,7 +97,7 @@
       params.appendChild(el('span', 'pv', fmt(r.p[i]) + ' ± ' + fmt(r.s[i], 2)));
     });
     c[2].textContent = '';
-    c[2].appendChild(badge(r.fault, r.fp));
+    c[2].appendChild(rowBadge(r, shown));
     c[3].textContent = r.fault === 'none' ? '' : fmt(r.onset ?? r.since, 5);
     c[4].textContent = r.baseline;
     c[5].textContent = r.adequate === null ? '—' : r.adequate ? 'yes' : 'no';
@@ -106,7 +123,7 @@
     fleet.pending = false;
     const tbody = $('#fleet tbody');
     const q = $('#filter').value.trim().toLowerCase();
-    const rank = (r) => (r.fault === 'none' ? 1 : 0);
+    const rank = (r) => (r.fault !== 'none' ? 0 : shownFault(r) === 'cleared' ? 1 : 2);
     const ids = [...fleet.rows.keys()].sort((a, b) =>
       rank(fleet.rows.get(a)) - rank(fleet.rows.get(b)) || collator.compare(a, b));
     for (const id of ids) {
@@ -116,7 +133,7 @@
         tr = newRow(id);
         fleet.trs.set(id, tr);
       }
-      if (tr._row !== r) {
+      if (tr._row !== r || tr._shown !== shownFault(r)) {
         tr._row = r;
         fillRow(tr, r);
       }
@@ -342,6 +359,14 @@
   }
 
   // ---------------------------------------------------------------- plotting
+  // Labels with as many decimals as the tick step needs.
+  function tickLabels(ticks) {
+    const step = ticks.length > 1 ? Math.abs(ticks[1] - ticks[0]) : 1;
+    const dec = Math.min(6, Math.max(0, -Math.floor(Math.log10(step) + 1e-9)));
+    const big = ticks.some((v) => Math.abs(v) >= 1e5);
+    return ticks.map((v) => (big ? v.toExponential(2) : v.toFixed(dec)));
+  }
+
   function niceTicks(lo, hi, count) {
     const span = hi - lo;
     if (!(span > 0)) return [lo];
@@ -387,18 +412,22 @@
     ctx.lineWidth = 1;
     ctx.textAlign = 'right';
     ctx.textBaseline = 'middle';
-    for (const v of niceTicks(lo, hi, 4)) {
+    const yt = niceTicks(lo, hi, 4);
+    const yl = tickLabels(yt);
+    yt.forEach((v, i) => {
       const y = T + (1 - (v - lo) / (hi - lo)) * ph;
       ctx.beginPath(); ctx.moveTo(L, y); ctx.lineTo(L + pw, y); ctx.stroke();
-      ctx.fillText(opt.log ? '1e' + v : fmt(v, 4), L - 4, y);
-    }
+      ctx.fillText(opt.log ? '1e' + v : yl[i], L - 4, y);
+    });
     ctx.textAlign = 'center';
     ctx.textBaseline = 'top';
-    for (const v of niceTicks(opt.x0, opt.x1, 8)) {
+    const xt = niceTicks(opt.x0, opt.x1, 8);
+    const xl = tickLabels(xt);
+    xt.forEach((v, i) => {
       const x = X(v);
       ctx.beginPath(); ctx.moveTo(x, T); ctx.lineTo(x, T + ph); ctx.stroke();
-      ctx.fillText(fmt(v, 4) + ' s', x, T + ph + 3);
-    }
+      ctx.fillText(xl[i] + ' s', x, T + ph + 3);
+    });
     ctx.save();
     ctx.beginPath(); ctx.rect(L, T, pw, ph); ctx.clip();
     for (const s of opt.shades || []) {
@@ -485,6 +514,6 @@
   $('#filter').addEventListener('input', () => renderFleet());
   $('#window').addEventListener('change', () => { if (sv) renderStream(); });
   window.addEventListener('resize', () => { if (sv) renderStream(); });
-  setInterval(() => { if (view === 'fleet') updateAges(); }, 500);
+  setInterval(() => { if (view === 'fleet') renderFleet(); }, 500);
   route();
 })();
