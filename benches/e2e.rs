@@ -28,7 +28,8 @@
 //! CPU share and peak RSS (VmHWM) and the publisher's CPU share, the change-point searches the
 //! daemon deferred, and how long after case a's fault the sampled streams named θ and σ.
 //!
-//! `dashboard`: `kfml dashboard --model …` as a child process fed by this process, which plays
+//! `dashboard [--streams K] [--seconds S] [--all-outputs | --no-model]`: `kfml dashboard --model
+//! …` (with `--outputs all`, or without a model) as a child process fed by this process, which plays
 //! a daemon and its robots: K streams (`--streams K`, default 1000) at 10 Hz, spread over the
 //! sample period, each step an input, a measurement and the estimate the estimator made of case
 //! a's simulated data (≈ 3.3 kB with its smoothed window) — the daemon itself is out of the
@@ -672,7 +673,12 @@ fn main() {
             Some("capacity") => capacity(&ks, seconds.unwrap_or(15.0), stagger).await,
             Some("dashboard") => {
                 let k = flag("--streams").map_or(1000, |s| s.parse().expect("--streams K"));
-                dashboard(k, seconds.unwrap_or(90.0)).await
+                let outputs = match () {
+                    _ if args.iter().any(|a| a == "--no-model") => None,
+                    _ if args.iter().any(|a| a == "--all-outputs") => Some("all"),
+                    _ => Some("viewed"),
+                };
+                dashboard(k, seconds.unwrap_or(90.0), outputs).await
             }
             None => {
                 latency(seconds.unwrap_or(31.4), true).await;
@@ -773,18 +779,16 @@ fn resident_mb(pid: u32) -> f64 {
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
-async fn dashboard(k: usize, seconds: f64) {
+async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
     let steps = Arc::new(synthetic_steps(seconds));
     let zport = free_local_port().unwrap();
     let http = free_local_port().unwrap();
+    let model = repo("config/models/robot-joint.json");
     let mut child = Command::new(kfml_bin())
-        .args([
-            "dashboard",
-            "--http",
-            &format!("127.0.0.1:{http}"),
-            "--model",
-        ])
-        .arg(repo("config/models/robot-joint.json"))
+        .args(["dashboard", "--http", &format!("127.0.0.1:{http}")])
+        .args(outputs.map(|_| "--model"))
+        .args(outputs.map(|_| &model))
+        .args(outputs.map(|o| format!("--outputs={o}")))
         .args(["-l", &format!("tcp/127.0.0.1:{zport}")])
         .arg("--no-multicast-scouting")
         .stdout(Stdio::null())
@@ -872,9 +876,14 @@ async fn dashboard(k: usize, seconds: f64) {
     }
 
     println!(
-        "dashboard: {k} streams at 10 Hz for {seconds} s (input, measurement, estimate of {} B \
+        "dashboard{}: {k} streams at 10 Hz for {seconds} s (input, measurement, estimate of {} B \
          per step and stream), staggered over the 100 ms period",
-        steps[0].estimate.0.len() + steps[0].estimate.1.len() + 8
+        match outputs {
+            Some("all") => " --model --outputs all",
+            Some(_) => " --model (--outputs viewed)",
+            None => " without --model",
+        },
+        steps[steps.len() - 1].estimate.0.len() + steps[steps.len() - 1].estimate.1.len() + 8
     );
     let start = Instant::now();
     let mut cpu_mark = None;

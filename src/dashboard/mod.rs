@@ -1,6 +1,6 @@
 //! `kfml dashboard`: the fleet live in a browser. A Zenoh client of the daemon's keys
-//! (`<prefix>/*/estimate`, `…/fault`, `…/baseline`, and with `--model` also `…/measurement` and
-//! `…/input` for the outputs) and an HTTP server (axum) of one page, its script and style
+//! (`<prefix>/*/estimate`, `…/fault`, `…/baseline`, and with `--model` also `…/measurement`, and
+//! `…/input` where D is not zero, for the outputs) and an HTTP server (axum) of one page, its script and style
 //! (embedded in the binary, no build step) and a small JSON API.
 //!
 //! The Zenoh callbacks parse each payload and update the [`state::Fleet`] under one mutex (a
@@ -19,12 +19,13 @@
 
 pub mod state;
 
+use std::collections::HashMap;
 use std::convert::Infallible;
 use std::future::Future;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use axum::extract::{Path, State};
@@ -42,7 +43,7 @@ use kfml_core::model::Model;
 use kfml_core::wire::{FaultEvent, InputSample, MeasurementSample};
 use kfml_io::zenoh_args::ZenohArgs;
 
-use state::{wall_ms, BaselineView, Cursor, EstimateView, Fleet, Row, StatusView};
+use state::{wall_ms, BaselineView, Cursor, Fleet, Row, StatusView};
 
 const INDEX_HTML: &str = include_str!("assets/index.html");
 const APP_JS: &str = include_str!("assets/app.js");
@@ -61,6 +62,11 @@ pub struct DashboardArgs {
     /// C x̂ + D u (from `…/measurement` and `…/input`).
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
+    /// Whose measurements (and inputs) the dashboard receives, with --model: `viewed` — a
+    /// stream's from the moment its view is first opened until `--history-s` after it closed —
+    /// or `all` (every stream's outputs in the history, twice the traffic of the estimates).
+    #[arg(long, value_enum, default_value = "viewed")]
+    pub outputs: Outputs,
     /// Seconds of history kept per stream (the last 600 points at full rate, older ones one per
     /// second).
     #[arg(long, value_name = "S", default_value_t = 300.0)]
@@ -76,6 +82,15 @@ pub struct DashboardArgs {
     pub zenoh: ZenohArgs,
 }
 
+/// Whose measurements the dashboard subscribes to (`--outputs`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Outputs {
+    /// The streams whose view is open (or was, within the history span).
+    Viewed,
+    /// Every stream.
+    All,
+}
+
 /// The dashboard's resolved settings.
 #[derive(Debug)]
 pub struct DashboardOptions {
@@ -85,6 +100,8 @@ pub struct DashboardOptions {
     pub http: SocketAddr,
     /// The model (for C x̂ + D u).
     pub model: Option<Arc<Model>>,
+    /// Whose measurements to receive.
+    pub outputs: Outputs,
     /// History per stream, seconds.
     pub history_s: f64,
     /// Push interval.
@@ -116,6 +133,7 @@ impl DashboardArgs {
             prefix: self.prefix.clone(),
             http: self.http,
             model,
+            outputs: self.outputs,
             history_s: self.history_s,
             push: Duration::from_millis(self.push_ms),
             stale_s: self.stale_s,
@@ -131,6 +149,7 @@ impl DashboardOptions {
             prefix: DEFAULT_PREFIX.into(),
             http,
             model,
+            outputs: Outputs::All,
             history_s: 300.0,
             push: Duration::from_millis(250),
             stale_s: 5.0,
@@ -143,6 +162,7 @@ impl DashboardOptions {
 #[derive(Clone)]
 struct App {
     fleet: Arc<Mutex<Fleet>>,
+    viewed: Option<Arc<Viewed>>,
     push: Duration,
     stale_s: f64,
     stop: watch::Receiver<bool>,
@@ -198,14 +218,20 @@ impl Dashboard {
             .map_err(anyhow::Error::from_boxed)
             .context("cannot open the Zenoh session")?;
 
+        let fleet_e = fleet.clone();
+        let estimates = session
+            .declare_subscriber(keys.all("estimate"))
+            .callback(move |sample| {
+                if let Some(e) = state::parse_estimate(&sample.payload().to_bytes()) {
+                    fleet_e.lock().expect("fleet lock").estimate(e, wall_ms());
+                }
+            })
+            .await
+            .map_err(anyhow::Error::from_boxed)
+            .context("cannot subscribe to the estimates")?;
+        let needs_input = fleet.lock().expect("fleet lock").needs_input();
         let mut subscribers = vec![
-            subscribe(
-                &session,
-                keys.all("estimate"),
-                &fleet,
-                |f, _, e: EstimateView| f.estimate(e, wall_ms()),
-            )
-            .await?,
+            estimates,
             subscribe(
                 &session,
                 keys.all("fault"),
@@ -221,7 +247,8 @@ impl Dashboard {
             )
             .await?,
         ];
-        if opts.model.is_some() {
+        let all = opts.model.is_some() && opts.outputs == Outputs::All;
+        if all {
             let k = keys.clone();
             subscribers.push(
                 subscribe(
@@ -236,6 +263,8 @@ impl Dashboard {
                 )
                 .await?,
             );
+        }
+        if all && needs_input {
             let k = keys.clone();
             subscribers.push(
                 subscribe(
@@ -273,8 +302,31 @@ impl Dashboard {
             }
         }));
 
+        let viewed = (opts.model.is_some() && opts.outputs == Outputs::Viewed).then(|| {
+            Arc::new(Viewed {
+                session: session.clone(),
+                keys: keys.clone(),
+                fleet: fleet.clone(),
+                needs_input,
+                streams: Mutex::new(HashMap::new()),
+                linger: Duration::from_secs_f64(opts.history_s),
+            })
+        });
+        if let Some(v) = viewed.clone() {
+            let mut sweep_stop = stop_rx.clone();
+            tasks.push(tokio::spawn(async move {
+                let mut tick = tokio::time::interval(Duration::from_secs(5));
+                loop {
+                    tokio::select! {
+                        _ = tick.tick() => v.sweep(),
+                        _ = sweep_stop.changed() => return,
+                    }
+                }
+            }));
+        }
         let app = App {
             fleet,
+            viewed,
             push: opts.push,
             stale_s: opts.stale_s,
             stop: stop_rx.clone(),
@@ -381,6 +433,99 @@ async fn catch_up(session: zenoh::Session, keys: Keys, fleet: Arc<Mutex<Fleet>>)
     }
 }
 
+/// The per-stream subscriptions to the measurements (and inputs) of the viewed streams.
+struct Viewed {
+    session: zenoh::Session,
+    keys: Keys,
+    fleet: Arc<Mutex<Fleet>>,
+    needs_input: bool,
+    streams: Mutex<HashMap<String, ViewedStream>>,
+    /// How long a stream's subscriptions outlive its last view.
+    linger: Duration,
+}
+
+/// A viewed stream's subscriptions and its open views.
+struct ViewedStream {
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    views: usize,
+    idle_since: Option<Instant>,
+}
+
+/// An open view of a stream: counted while it lives.
+struct ViewGuard {
+    viewed: Arc<Viewed>,
+    id: String,
+}
+
+impl Drop for ViewGuard {
+    fn drop(&mut self) {
+        let mut m = self.viewed.streams.lock().expect("viewed lock");
+        if let Some(v) = m.get_mut(&self.id) {
+            v.views -= 1;
+            if v.views == 0 {
+                v.idle_since = Some(Instant::now());
+            }
+        }
+    }
+}
+
+impl Viewed {
+    /// Counts a view of `id`, subscribing to its measurements on its first; None for an id that
+    /// is no key chunk.
+    async fn open(self: &Arc<Self>, id: &str) -> Option<ViewGuard> {
+        kfml_core::keys::validate_chunk(id).ok()?;
+        let known = {
+            let mut m = self.streams.lock().expect("viewed lock");
+            m.get_mut(id).map(|v| {
+                v.views += 1;
+                v.idle_since = None;
+            })
+        };
+        if known.is_none() {
+            let mut subs = vec![];
+            let owned = id.to_string();
+            let sub = subscribe(
+                &self.session,
+                self.keys.measurement(id),
+                &self.fleet,
+                move |f, _, m: MeasurementSample| f.measurement(&owned, m),
+            )
+            .await;
+            subs.extend(sub.map_err(|e| tracing::warn!("{e:#}")).ok());
+            if self.needs_input {
+                let owned = id.to_string();
+                let sub = subscribe(
+                    &self.session,
+                    self.keys.input(id),
+                    &self.fleet,
+                    move |f, _, i: InputSample| f.input(&owned, i),
+                )
+                .await;
+                subs.extend(sub.map_err(|e| tracing::warn!("{e:#}")).ok());
+            }
+            let mut m = self.streams.lock().expect("viewed lock");
+            // Another view may have subscribed meanwhile: then these subscriptions go.
+            let v = m.entry(id.to_string()).or_insert(ViewedStream {
+                _subscribers: subs,
+                views: 0,
+                idle_since: None,
+            });
+            v.views += 1;
+            v.idle_since = None;
+        }
+        Some(ViewGuard {
+            viewed: self.clone(),
+            id: id.to_string(),
+        })
+    }
+
+    /// Undeclares the subscriptions of streams not viewed for `linger`.
+    fn sweep(&self) {
+        let mut m = self.streams.lock().expect("viewed lock");
+        m.retain(|_, v| v.idle_since.is_none_or(|t| t.elapsed() < self.linger));
+    }
+}
+
 fn asset(content_type: &'static str, body: &'static str) -> Response {
     (
         [
@@ -483,7 +628,13 @@ async fn fleet_events(State(app): State<App>) -> impl IntoResponse {
 }
 
 async fn stream_events(State(app): State<App>, Path(id): Path<String>) -> impl IntoResponse {
-    push_stream(app, Cursor::default(), move |app, cursor| {
+    // The view's stream's measurements are received while the page is open (the guard, in the
+    // push channel's state, lets go when the page does).
+    let guard = match &app.viewed {
+        Some(v) => v.open(&id).await,
+        None => None,
+    };
+    push_stream(app, (Cursor::default(), guard), move |app, (cursor, _)| {
         let update = app
             .fleet
             .lock()

@@ -132,6 +132,24 @@ pub struct StatusView {
     pub last_estimate: Option<EstimateView>,
 }
 
+/// Parses an estimate. The smoothed window (N × n numbers, most of the payload) is cut out
+/// unread when it sits where the daemon writes it, between `,"smoothed":` and `,"fit":` (a JSON
+/// string cannot hold either: its quotes would be escaped); else the whole payload is parsed.
+pub fn parse_estimate(bytes: &[u8]) -> Option<EstimateView> {
+    use memchr::memmem::find;
+    if let Some(a) = find(bytes, b",\"smoothed\":") {
+        if let Some(len) = find(&bytes[a..], b",\"fit\":") {
+            let mut cut = Vec::with_capacity(bytes.len() - len);
+            cut.extend_from_slice(&bytes[..a]);
+            cut.extend_from_slice(&bytes[a + len..]);
+            if let Ok(e) = serde_json::from_slice(&cut) {
+                return Some(e);
+            }
+        }
+    }
+    serde_json::from_slice(bytes).ok()
+}
+
 /// The fault state of a row: `none`, `parameter` or `mismatch`.
 fn fault_state(f: &FaultView) -> &'static str {
     match (f.active, f.kind) {
@@ -255,18 +273,21 @@ struct History {
     /// Points pushed so far (the index of the next one), for the page's cursor.
     pushed: u64,
     span_s: f64,
+    /// Most thinned points kept.
+    older_cap: usize,
 }
 
 impl History {
     fn new(layout: Layout, span_s: f64) -> History {
         let stride = layout.stride();
-        let older = (span_s / THIN_S).ceil() as usize;
+        let older_cap = ((span_s / THIN_S).ceil() as usize).min(4096);
         History {
             layout,
             recent: Ring::with_capacity(RECENT_POINTS, stride),
-            older: Ring::with_capacity(older.min(4096), stride),
+            older: Ring::with_capacity(older_cap, stride),
             pushed: 0,
             span_s,
+            older_cap,
         }
     }
 
@@ -277,17 +298,23 @@ impl History {
             self.recent.clear();
             self.older.clear();
         }
-        self.recent.push(t, vals);
-        self.pushed += 1;
-        while self.recent.len() > RECENT_POINTS {
+        // Room is made before each push, so the rings never outgrow their first allocation.
+        while self.older.t.front().is_some_and(|&t0| t0 < t - self.span_s)
+            || self.older.len() >= self.older_cap
+        {
+            self.older.pop_front(stride);
+        }
+        while self.recent.len() >= RECENT_POINTS {
             let (t0, v0) = self.recent.pop_front(stride).expect("not empty");
-            if self.older.t.back().is_none_or(|&last| t0 >= last + THIN_S) {
+            if t0 >= t - self.span_s
+                && self.older.len() < self.older_cap
+                && self.older.t.back().is_none_or(|&last| t0 >= last + THIN_S)
+            {
                 self.older.push(t0, v0);
             }
         }
-        while self.older.t.front().is_some_and(|&t0| t0 < t - self.span_s) {
-            self.older.pop_front(stride);
-        }
+        self.recent.push(t, vals);
+        self.pushed += 1;
     }
 
     /// Sets y of the last point when it is at `t` and has none (its measurement came after its
@@ -455,6 +482,11 @@ impl OutputModel {
         &self.model
     }
 
+    /// Whether ŷ needs the input (D is not zero, or depends on the parameters).
+    pub fn needs_input(&self) -> bool {
+        !self.d_zero && self.model.m() > 0
+    }
+
     /// C x + D u at `p` (u ignored where D is zero); None when the dimensions do not fit.
     fn output(&self, p: &[f64], x: &[f64], u: Option<&[f64]>) -> Option<Vec<f64>> {
         let (n, m) = (self.model.n(), self.model.m());
@@ -570,6 +602,11 @@ impl Fleet {
         }
     }
 
+    /// Whether ŷ is computed and needs the inputs.
+    pub fn needs_input(&self) -> bool {
+        self.output.as_ref().is_some_and(OutputModel::needs_input)
+    }
+
     /// Streams known.
     pub fn len(&self) -> usize {
         self.streams.len()
@@ -592,7 +629,7 @@ impl Fleet {
         }
         let names: Vec<&String> = e.parameters.keys().collect();
         let tests = e.adequacy.as_ref().map_or(0, |a| a.whiteness.len() + 1);
-        let stream = self.streams.entry(e.stream.clone()).or_insert_with(|| {
+        if !self.streams.contains_key(&e.stream) {
             let outputs: Vec<String> = match output {
                 Some(o) => o.model().outputs.clone(),
                 None => vec![],
@@ -620,7 +657,7 @@ impl Fleet {
                 },
                 outputs: outputs.len(),
             };
-            Stream {
+            let stream = Stream {
                 row: Row {
                     id: e.stream.clone(),
                     t: f64::NAN,
@@ -649,8 +686,10 @@ impl Fleet {
                 reference: None,
                 measurements: VecDeque::new(),
                 inputs: VecDeque::new(),
-            }
-        });
+            };
+            self.streams.insert(e.stream.clone(), stream);
+        }
+        let stream = self.streams.get_mut(&e.stream).expect("inserted");
         let restarted = e.t < stream.row.t && e.seq > stream.row.seq;
         if e.seq <= stream.row.seq && stream.count > 0 && !restarted {
             return; // a duplicate or an old status reply
@@ -958,6 +997,41 @@ mod tests {
         assert!(f.rows_since(v).0.is_empty());
         f.estimate(estimate("r1", 0.2, 1, 9.0, NONE), 3.0);
         assert!(f.rows_since(v).0.is_empty());
+    }
+
+    #[test]
+    fn an_estimate_parses_with_its_smoothed_window_cut_out() {
+        let model = model();
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/case_a_seed1.data.csv"
+        ))
+        .unwrap();
+        let data = kfml_core::data::parse_csv(&text, &model, "case a").unwrap();
+        let cfg = kfml_core::estimator::EstimatorConfig::default();
+        let mut est = kfml_core::estimator::Estimator::new("r", model.clone(), cfg);
+        let mut checked = 0;
+        for k in 0..40 {
+            let e = est.step_data(&data, k, true).unwrap();
+            let json = serde_json::to_string(&e).unwrap();
+            let fast = parse_estimate(json.as_bytes()).unwrap();
+            let full: EstimateView = serde_json::from_str(&json).unwrap();
+            assert_eq!((fast.t, fast.seq), (e.t, e.seq));
+            assert_eq!(fast.parameters["theta"], e.parameters["theta"]);
+            assert_eq!(fast.std["sigma"], e.std["sigma"]);
+            assert_eq!(fast.state.x, e.state.x);
+            let p = |v: &EstimateView| v.adequacy.as_ref().map(|a| a.whiteness["tacho"].p_value);
+            assert_eq!(p(&fast), p(&full));
+            if e.smoothed.is_some() {
+                assert!(json.contains(",\"smoothed\":{") && p(&fast).is_some());
+                checked += 1;
+            }
+        }
+        assert!(checked >= 10, "{checked} estimates with a smoothed window");
+        // A payload without the usual order still parses, whole.
+        let odd = r#"{"smoothed":null,"stream":"r","t":1,"seq":0,"parameters":{},"std":{},
+            "fault":{"active":false},"state":{"x":[]}}"#;
+        assert_eq!(parse_estimate(odd.as_bytes()).unwrap().seq, 0);
     }
 
     #[test]
