@@ -5,6 +5,7 @@
 //!     cargo bench --bench e2e -- latency [--seconds S]
 //!     cargo bench --bench e2e -- floor [--seconds S]
 //!     cargo bench --bench e2e -- capacity [--streams 100,200,400,...] [--seconds S] [--stagger]
+//!     cargo bench --bench e2e -- dashboard [--streams K] [--seconds S] [--all-outputs | --no-model]
 //!
 //! `latency`: one stream of case a at 10 Hz published by this process; for every measurement,
 //! the time from its `put` to the receipt of its estimate, and the same minus the estimate's own
@@ -28,14 +29,14 @@
 //! CPU share and peak RSS (VmHWM) and the publisher's CPU share, the change-point searches the
 //! daemon deferred, and how long after case a's fault the sampled streams named θ and σ.
 //!
-//! `dashboard [--streams K] [--seconds S] [--all-outputs | --no-model]`: `kfml dashboard --model
-//! …` (with `--outputs all`, or without a model) as a child process fed by this process, which plays
-//! a daemon and its robots: K streams (`--streams K`, default 1000) at 10 Hz, spread over the
-//! sample period, each step an input, a measurement and the estimate the estimator made of case
-//! a's simulated data (≈ 3.3 kB with its smoothed window) — the daemon itself is out of the
-//! budget. Two Server-Sent Events clients read the fleet view's and one stream view's push
-//! channels, as a page would. Prints the dashboard's CPU share after a 10 s warm-up and its RSS,
-//! and the latency from an estimate's `put` to its arrival in each push channel.
+//! `dashboard [--streams K] [--seconds S] [--all-outputs | --no-model]`: `kfml dashboard
+//! --model …` (with `--outputs all`, or without a model) as a child process fed by this process,
+//! which plays a daemon and its robots: K streams (default 1000) at 10 Hz, spread over the sample
+//! period, each step an input, a measurement and the estimate the estimator made of case a's
+//! simulated data (≈ 3.7 kB with its smoothed window) — the daemon itself is out of the budget.
+//! Two Server-Sent Events clients read the fleet view's and one stream view's push channels, as
+//! a page would. Prints the dashboard's CPU share after a 10 s warm-up and its RSS, and the
+//! latency from an estimate's `put` to its arrival in each push channel.
 //!
 //! `KFML_E2E_DAEMON_ARGS` adds flags to every daemon started (to compare settings, e.g.
 //! `KFML_E2E_DAEMON_ARGS="--search-defer-ms 20"`).

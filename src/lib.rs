@@ -14,8 +14,9 @@
 //! - `kfml` (this crate): [`cli`] and [`config`] (flags and the daemon's
 //!   config file), [`service`] (the daemon: intake, input pairing, fit workers, publishing,
 //!   status), [`calibrate`] (`kfml calibrate`, `kfml baseline`: baselines offline and from a
-//!   daemon), [`dashboard`] (`kfml dashboard`: the fleet in a browser), [`demo`], [`eval`], [`check`] (`kfml check`: a model file's matrices and
-//!   discretisation), [`report`] (`kfml report`: SVG figures of a run) and the `kfml` binary.
+//!   daemon), [`dashboard`] (`kfml dashboard`: the fleet in a browser), [`demo`], [`eval`],
+//!   [`check`] (`kfml check`: a model file's matrices and discretisation), [`report`]
+//!   (`kfml report`: SVG figures of a run) and the `kfml` binary.
 //! - `sim-publisher`: the companion publisher, over `kfml-core` and `kfml-io`.
 //!
 //! The paper's equations and the functions that implement them are tabled in `kfml-core`'s

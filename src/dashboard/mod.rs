@@ -1,14 +1,15 @@
 //! `kfml dashboard`: the fleet live in a browser. A Zenoh client of the daemon's keys
-//! (`<prefix>/*/estimate`, `…/fault`, `…/baseline`, and with `--model` also `…/measurement`, and
-//! `…/input` where D is not zero, for the outputs) and an HTTP server (axum) of one page, its script and style
-//! (embedded in the binary, no build step) and a small JSON API.
+//! (`<prefix>/*/estimate`, `…/fault`, `…/baseline`; with `--model` also the viewed streams' or
+//! every stream's `…/measurement`, and `…/input` where D is not zero, for the outputs) and an
+//! HTTP server (axum) of one page, its script and style (embedded in the binary, no build step)
+//! and a small JSON API.
 //!
-//! The Zenoh callbacks parse each payload and update the [`state::Fleet`] under one mutex (a
-//! few µs; nothing else runs there). The pages never see every estimate: each push channel (a
-//! Server-Sent Events stream per page) wakes every `--push-ms` and sends what changed since its
-//! last message — the fleet view the changed rows (at most one per stream per push, so 1000
-//! streams at 10 Hz reach the page as four batches a second), the stream view the new points of
-//! its stream.
+//! The Zenoh callbacks parse each payload and update the [`state::Fleet`] under one mutex
+//! (nothing slow runs under it: the handlers copy what they send out and serialise it after).
+//! The pages never see every estimate: each push channel (a Server-Sent Events stream per page)
+//! wakes every `--push-ms` and sends what changed since its last message — the fleet view the
+//! changed rows (at most one per stream per push, so 1000 streams at 10 Hz reach the page as
+//! four batches a second), the stream view the new points of its stream.
 //!
 //! HTTP API (JSON, read only):
 //! - `GET /api/fleet`: every stream's row;

@@ -976,7 +976,7 @@ mod tests {
         let mut f = Fleet::new(None, 300.0);
         f.estimate(estimate("r1", 0.1, 0, 1.0, NONE), 1.0);
         f.estimate(estimate("r1", 0.2, 1, 1.5, THETA), 2.0);
-        let (rows, v) = f.rows_since(0);
+        let (rows, _) = f.rows_since(0);
         assert_eq!(rows.len(), 1);
         let r = &rows[0];
         assert_eq!((r.seq, r.p[0], r.s[0], r.s[1]), (1, 1.5, Some(0.01), None));

@@ -296,3 +296,25 @@ async fn fleet_and_stream_views_in_chromium() {
     drop(dashboard);
     drop(daemon);
 }
+
+/// Bad flags are usage errors (exit code 2) that name the flag or the file, before any Zenoh
+/// session or listener starts.
+#[test]
+fn bad_flags_are_usage_errors_naming_the_flag() {
+    for (args, want) in [
+        (["--prefix", "kfml/*"], "--prefix"),
+        (["--history-s", "0"], "--history-s"),
+        (["--stale-s", "nan"], "--stale-s"),
+        (["--push-ms", "0"], "--push-ms"),
+        (["--model", "no/such/model.json"], "no/such/model.json"),
+    ] {
+        let out = Command::new(kfml_bin())
+            .arg("dashboard")
+            .args(args)
+            .output()
+            .expect("run kfml dashboard");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains(want), "{args:?}: {stderr}");
+    }
+}
