@@ -36,7 +36,8 @@
 //! simulated data (≈ 3.7 kB with its smoothed window) — the daemon itself is out of the budget.
 //! Two Server-Sent Events clients read the fleet view's and one stream view's push channels, as
 //! a page would. Prints the dashboard's CPU share after a 10 s warm-up and its RSS, and the
-//! latency from an estimate's `put` to its arrival in each push channel.
+//! latency from an estimate's `put` to its arrival in each push channel. `--client`: the
+//! dashboard in Zenoh client mode, connecting to this process.
 //!
 //! `KFML_E2E_DAEMON_ARGS` adds flags to every daemon started (to compare settings, e.g.
 //! `KFML_E2E_DAEMON_ARGS="--search-defer-ms 20"`).
@@ -785,12 +786,27 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
     let zport = free_local_port().unwrap();
     let http = free_local_port().unwrap();
     let model = repo("config/models/robot-joint.json");
+    // `--client`: the dashboard a Zenoh client connecting to this process (which listens),
+    // instead of a listening peer.
+    let client = std::env::args().any(|a| a == "--client");
+    let endpoint = format!("tcp/127.0.0.1:{zport}");
+    let zenoh_flags: Vec<&str> = if client {
+        vec!["-m", "client", "-e", &endpoint]
+    } else {
+        vec!["-l", &endpoint]
+    };
+    let session = if client {
+        let cfg = ZenohArgs::loopback(Some(zport), None).to_config().unwrap();
+        Some(zenoh::open(cfg).await.expect("open zenoh session"))
+    } else {
+        None
+    };
     let mut child = Command::new(kfml_bin())
         .args(["dashboard", "--http", &format!("127.0.0.1:{http}")])
         .args(outputs.map(|_| "--model"))
         .args(outputs.map(|_| &model))
         .args(outputs.map(|o| format!("--outputs={o}")))
-        .args(["-l", &format!("tcp/127.0.0.1:{zport}")])
+        .args(&zenoh_flags)
         .arg("--no-multicast-scouting")
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
@@ -798,9 +814,15 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
         .expect("spawn kfml dashboard");
     let pid = child.id();
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let cfg = ZenohArgs::loopback(None, Some(zport)).to_config().unwrap();
-    let session = zenoh::open(cfg).await.expect("open zenoh session");
-    wait_connected(&session).await;
+    let session = match session {
+        Some(s) => s,
+        None => {
+            let cfg = ZenohArgs::loopback(None, Some(zport)).to_config().unwrap();
+            let s = zenoh::open(cfg).await.expect("open zenoh session");
+            wait_connected(&s).await;
+            s
+        }
+    };
 
     let ids: Vec<String> = (0..k).map(|i| format!("robot-{i}")).collect();
     let mut pubs = Vec::with_capacity(k);
@@ -817,6 +839,12 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
             );
         }
         pubs.push(three);
+    }
+    // The dashboard's subscription has reached this session.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !pubs[0][2].matching_status().await.unwrap().matching() {
+        assert!(Instant::now() < deadline, "the dashboard did not subscribe");
+        tokio::time::sleep(Duration::from_millis(50)).await;
     }
     // Wall time of each (stream, seq) estimate's put.
     let put_at: Arc<Mutex<Vec<Vec<f64>>>> =
@@ -881,6 +909,7 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
          per step and stream), staggered over the 100 ms period",
         match outputs {
             Some("all") => " --model --outputs all",
+            Some(_) if client => " --model (--outputs viewed) -m client",
             Some(_) => " --model (--outputs viewed)",
             None => " without --model",
         },
