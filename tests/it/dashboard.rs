@@ -54,7 +54,7 @@ fn browser_tools() -> Result<(PathBuf, Option<String>), String> {
              KFML_PLAYWRIGHT to its directory): {}",
             String::from_utf8_lossy(&o.stderr)
                 .lines()
-                .next()
+                .find(|l| l.contains("Error"))
                 .unwrap_or("")
         )),
         Ok(_) => Ok((chromium, playwright)),
