@@ -26,6 +26,9 @@ pub const RECENT_POINTS: usize = 600;
 pub const THIN_S: f64 = 1.0;
 /// Fault events kept per stream.
 pub const MAX_EVENTS: usize = 200;
+/// An estimate older in seq and t than the last is taken for a late reply within this long of
+/// the last one, ms (a stream's restart after that is taken as it comes).
+const OLD_REPLY_MS: f64 = 5000.0;
 /// Measurements (and inputs) kept per stream while their estimates are awaited.
 const PENDING: usize = 32;
 
@@ -690,9 +693,15 @@ impl Fleet {
             self.streams.insert(e.stream.clone(), stream);
         }
         let stream = self.streams.get_mut(&e.stream).expect("inserted");
-        let restarted = e.t < stream.row.t && e.seq > stream.row.seq;
-        if e.seq <= stream.row.seq && stream.count > 0 && !restarted {
-            return; // a duplicate or an old status reply
+        // A duplicate or an old status reply is no newer in seq nor in t; a restarted daemon
+        // starts seq over (t goes on), a stream's restarted clock starts t over (seq goes on);
+        // after a silence of OLD_REPLY_MS anything starts the stream afresh.
+        let old = stream.count > 0
+            && e.seq <= stream.row.seq
+            && e.t <= stream.row.t
+            && w - stream.row.w < OLD_REPLY_MS;
+        if old {
+            return;
         }
         let l = stream.history.layout;
         if l.params != e.parameters.len() {
@@ -997,6 +1006,16 @@ mod tests {
         assert!(f.rows_since(v).0.is_empty());
         f.estimate(estimate("r1", 0.2, 1, 9.0, NONE), 3.0);
         assert!(f.rows_since(v).0.is_empty());
+        // A restarted daemon's seq starts over while t goes on; a restarted clock the reverse.
+        f.estimate(estimate("r1", 0.4, 0, 1.25, NONE), 5.0);
+        assert_eq!(f.rows_since(v).0[0].p[0], 1.25);
+        f.estimate(estimate("r1", 0.1, 1, 1.5, NONE), 6.0);
+        assert_eq!(f.rows_since(v).0[0].p[0], 1.5);
+        // Older in both within 5 s: a late reply, ignored; after a silence: taken.
+        f.estimate(estimate("r1", 0.0, 0, 2.0, NONE), 7.0);
+        assert_eq!(f.rows_since(v).0[0].p[0], 1.5);
+        f.estimate(estimate("r1", 0.0, 0, 2.0, NONE), 6000.0);
+        assert_eq!(f.rows_since(v).0[0].p[0], 2.0);
     }
 
     #[test]
