@@ -163,6 +163,8 @@ impl DashboardOptions {
 #[derive(Clone)]
 struct App {
     fleet: Arc<Mutex<Fleet>>,
+    /// Woken when a stream's fault state changes.
+    fault_changed: Arc<tokio::sync::Notify>,
     viewed: Option<Arc<Viewed>>,
     push: Duration,
     stale_s: f64,
@@ -220,11 +222,16 @@ impl Dashboard {
             .context("cannot open the Zenoh session")?;
 
         let fleet_e = fleet.clone();
+        let fault_changed = Arc::new(tokio::sync::Notify::new());
+        let notify = fault_changed.clone();
         let estimates = session
             .declare_subscriber(keys.all("estimate"))
             .callback(move |sample| {
                 if let Some(e) = state::parse_estimate(&sample.payload().to_bytes()) {
-                    fleet_e.lock().expect("fleet lock").estimate(e, wall_ms());
+                    let changed = fleet_e.lock().expect("fleet lock").estimate(e, wall_ms());
+                    if changed {
+                        fault_changed.notify_waiters();
+                    }
                 }
             })
             .await
@@ -327,6 +334,7 @@ impl Dashboard {
         }
         let app = App {
             fleet,
+            fault_changed: notify,
             viewed,
             push: opts.push,
             stale_s: opts.stale_s,
@@ -545,6 +553,9 @@ fn json<T: Serialize>(v: &T) -> Response {
     }
 }
 
+/// The wait after a fault change before its push: the changes of that moment share a batch.
+const FAULT_PUSH_GAP: Duration = Duration::from_millis(20);
+
 /// A batch of fleet rows, as pushed to the fleet view.
 #[derive(Serialize)]
 struct FleetBatch {
@@ -594,6 +605,11 @@ fn push_stream<C: Send + 'static>(
                 }
                 tokio::select! {
                     _ = tick.tick() => {}
+                    // A fault shows at once, not at the next tick; at most one such push per
+                    // FAULT_PUSH_GAP, so a fleet faulting at once still gets batches.
+                    _ = app.fault_changed.notified() => {
+                        tokio::time::sleep(FAULT_PUSH_GAP).await;
+                    }
                     _ = app.stop.changed() => return None,
                 }
                 if let Some(data) = next(&app, &mut cursor) {

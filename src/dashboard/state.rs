@@ -621,8 +621,9 @@ impl Fleet {
     }
 
     /// Takes in an estimate (received at wall time `w`); an older one than the last is ignored
-    /// unless the stream's clock started over.
-    pub fn estimate(&mut self, e: EstimateView, w: f64) {
+    /// unless the stream's clock started over. True when the stream's fault state changed (the
+    /// push channels then go before their next tick).
+    pub fn estimate(&mut self, e: EstimateView, w: f64) -> bool {
         self.version += 1;
         let version = self.version;
         let history_s = self.history_s;
@@ -701,11 +702,11 @@ impl Fleet {
             && e.t <= stream.row.t
             && w - stream.row.w < OLD_REPLY_MS;
         if old {
-            return;
+            return false;
         }
         let l = stream.history.layout;
         if l.params != e.parameters.len() {
-            return; // another model's stream under the same id: not mixed into the plots
+            return false; // another model's stream under the same id: not mixed into the plots
         }
         let p: Vec<f64> = e.parameters.values().copied().collect();
         let s: Vec<Option<f64>> = e.std.values().copied().collect();
@@ -781,6 +782,7 @@ impl Fleet {
         row.seq = e.seq;
         row.p = p;
         row.s = s;
+        let changed = row.fault != fault || row.fp != e.fault.parameters;
         row.fault = fault;
         row.fp = e.fault.parameters;
         row.since = e.fault.since;
@@ -790,6 +792,7 @@ impl Fleet {
         row.w = w;
         stream.count += 1;
         stream.version = version;
+        changed
     }
 
     /// Takes in a measurement of `stream` (its y is kept for the estimate at the same t).
