@@ -7,9 +7,10 @@
 //! The Zenoh callbacks parse each payload and update the [`state::Fleet`] under one mutex
 //! (nothing slow runs under it: the handlers copy what they send out and serialise it after).
 //! The pages never see every estimate: each push channel (a Server-Sent Events stream per page)
-//! wakes every `--push-ms` and sends what changed since its last message — the fleet view the
-//! changed rows (at most one per stream per push, so 1000 streams at 10 Hz reach the page as
-//! four batches a second), the stream view the new points of its stream.
+//! wakes every `--push-ms` (and at once when a stream's fault state changes) and sends what
+//! changed since its last message — the fleet view the changed rows (at most one per stream per
+//! push, so 1000 streams at 10 Hz reach the page as four batches a second), the stream view the
+//! new points of its stream.
 //!
 //! HTTP API (JSON, read only):
 //! - `GET /api/fleet`: every stream's row;
