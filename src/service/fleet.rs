@@ -12,11 +12,13 @@
 //!   gets on them, and a zenohd storage on the same keys keeps them across a restart of the
 //!   whole fleet.
 //! - **Takeover**: a daemon that finds itself the owner of a stream it has no state for (it
-//!   joined, its owner left or died, or it restarted) fetches the stream's recent samples from
-//!   the publisher's zenoh-ext AdvancedPublisher cache (a get on
-//!   `<prefix>/<stream>/{input,measurement}/@adv/pub/**`), replays those up to the checkpoint's
-//!   `t` without publishing (they rebuild the window, so its first estimate is fitted) and
-//!   estimates every later one, continuing `seq` from the checkpoint with the next epoch.
+//!   joined, its owner left or died, or it restarted) rebuilds the window from the stream's
+//!   recent samples: the payloads it kept while another daemon owned the stream ([`Ring`]),
+//!   when they reach a whole span back past the checkpoint, else the publisher's zenoh-ext
+//!   AdvancedPublisher cache (a get on `<prefix>/<stream>/{input,measurement}/@adv/pub/**`).
+//!   It replays those up to the checkpoint's `t` without publishing (its first estimate is then
+//!   fitted) and estimates every later one, continuing `seq` from the checkpoint with the next
+//!   epoch.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
