@@ -1,7 +1,7 @@
 //! Fleet mode over real processes: a zenohd router, three `kfml serve --fleet` in client mode
-//! (1 s lease, `config/fleet-zenoh.json5`) and `sim-publisher --streams 300` with its
+//! (2 s lease, `config/fleet-zenoh.json5`) and `sim-publisher --streams 300` with its
 //! AdvancedPublisher cache. One daemon is SIGKILLed, then started again (a new member), then
-//! another one gets SIGTERM. Every measurement of every stream must have an estimate, `seq`
+//! the two others are SIGTERMed and replaced one at a time (a rolling restart). Every measurement of every stream must have an estimate, `seq`
 //! must be contiguous, a duplicate may only come from a hand-over (a different epoch), every
 //! takeover's first estimate is fitted, and once the set settles each stream has one owner.
 
@@ -257,6 +257,24 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
         .expect("one daemon gone")
         .clone();
 
+    // 4. The rest of a rolling restart: the SIGTERMed daemon's replacement joins, then the
+    //    last original daemon is SIGTERMed and replaced, one at a time; every daemon of the
+    //    run has been replaced once.
+    let mut old = vec![std::mem::replace(&mut daemons[1], daemon(port))];
+    dump.0.lock().unwrap().push(daemons[1].stderr.clone());
+    wait_members(&watcher, 3).await;
+    tokio::time::sleep_until(at(24.0).into()).await;
+    daemons[2].sigterm();
+    let status = daemons[2].wait_exit(Duration::from_secs(5));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "SIGTERM exit: {status:?}"
+    );
+    wait_members(&watcher, 2).await;
+    old.push(std::mem::replace(&mut daemons[2], daemon(port)));
+    dump.0.lock().unwrap().push(daemons[2].stderr.clone());
+    wait_members(&watcher, 3).await;
+
     let out = tokio::task::spawn_blocking(move || sim.wait_with_output())
         .await
         .unwrap()
@@ -291,7 +309,7 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
     let table = String::from_utf8_lossy(&table.stdout).to_string();
     eprintln!("{table}");
     assert!(
-        table.contains(&format!("2 daemons, {STREAMS} streams")),
+        table.contains(&format!("3 daemons, {STREAMS} streams")),
         "kfml fleet status: {table}"
     );
 
