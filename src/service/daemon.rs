@@ -57,8 +57,10 @@ pub struct Daemon {
 /// What fleet mode declares: the token, the watch on the other tokens, the checkpoints.
 pub(super) struct FleetParts {
     token: zenoh::liveliness::LivelinessToken,
-    _members: zenoh::pubsub::Subscriber<()>,
-    _checkpoints: zenoh::pubsub::Subscriber<()>,
+    /// The watch on the daemons' tokens (kept declared).
+    members: zenoh::pubsub::Subscriber<()>,
+    /// The checkpoint replica's subscriber (kept declared).
+    checkpoints: zenoh::pubsub::Subscriber<()>,
     checkpoint_queryable: Queryable,
     store: Arc<CheckpointStore>,
     /// The sample subscribers: AdvancedSubscribers with recovery of missed samples.
@@ -244,7 +246,7 @@ impl Daemon {
                 (
                     Some(f.token),
                     f.subscribers,
-                    Some((f._members, f._checkpoints)),
+                    Some((f.members, f.checkpoints)),
                     Some(task),
                 )
             }
@@ -305,7 +307,10 @@ impl Daemon {
         if let Some(token) = fleet_token {
             // Hand the streams over: the last checkpoints first, then the token goes, and the
             // new owners take the samples since from the publishers' caches.
-            hand_over(&session, &registry).await;
+            let r = registry.clone();
+            if let Err(e) = tokio::task::spawn_blocking(move || hand_over(&r)).await {
+                warn!("putting the final checkpoints: {e}");
+            }
             if let Err(e) = token.undeclare().await {
                 warn!("withdrawing the liveliness token: {e}");
             }
@@ -462,8 +467,8 @@ async fn start_fleet(
     info!(zid = %me, members = n, "fleet mode: token {}", keys.daemon_token(&me));
     Ok(FleetParts {
         token,
-        _members: members,
-        _checkpoints: checkpoints,
+        members,
+        checkpoints,
         checkpoint_queryable,
         store,
         subscribers,
@@ -502,9 +507,9 @@ async fn serve_checkpoints(queryable: Queryable, store: Arc<CheckpointStore>, pr
     }
 }
 
-/// Puts the final checkpoint (`handed_over`) of every stream this daemon has, after its fits
-/// drained: the next owner continues `seq` exactly.
-async fn hand_over(session: &zenoh::Session, registry: &Registry) {
+/// Puts the final checkpoint (`handed_over`) of every stream this daemon has, through the
+/// streams' own sinks, after its fits drained: the next owner continues `seq` exactly.
+fn hand_over(registry: &Registry) {
     let streams: Vec<_> = registry
         .streams
         .read()
@@ -512,28 +517,11 @@ async fn hand_over(session: &zenoh::Session, registry: &Registry) {
         .values()
         .cloned()
         .collect();
-    let keys = Keys::new(registry.prefix.as_str());
-    let mut put = 0;
-    for s in streams {
-        let c = {
-            let engine = lock(&s.engine);
-            s.checkpoint(&engine, true)
-        };
-        let Some(c) = c else { continue };
-        let Ok(json) = fleet::to_json(&c) else {
-            continue;
-        };
-        match session
-            .put(keys.checkpoint(&c.stream), json)
-            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
-            .await
-        {
-            Ok(()) => put += 1,
-            Err(e) => warn!(stream = %c.stream, "cannot put the final checkpoint: {e}"),
-        }
+    for s in &streams {
+        s.put_checkpoint(&mut lock(&s.engine), true);
     }
     info!(
-        streams = put,
+        streams = streams.len(),
         "handed the streams over: final checkpoints put"
     );
 }

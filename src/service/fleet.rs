@@ -24,7 +24,6 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 use std::time::Duration;
 
-use anyhow::Result;
 use tracing::debug;
 use zenoh::query::{ConsolidationMode, QueryTarget, ReplyKeyExpr};
 use zenoh::sample::Sample;
@@ -273,11 +272,6 @@ impl Ring {
 /// The zid in a daemon token's key `<prefix>/@daemon/<zid>`.
 pub fn token_zid(key: &str) -> Option<&str> {
     key.rsplit_once("/@daemon/").map(|(_, zid)| zid)
-}
-
-/// A checkpoint's JSON.
-pub fn to_json(c: &Checkpoint) -> Result<Vec<u8>> {
-    Ok(serde_json::to_vec(c)?)
 }
 
 #[cfg(test)]

@@ -240,8 +240,6 @@ pub(crate) struct Stats {
     pub dropped: u64,
     pub replayed: u64,
     pub last_estimate: Option<Estimate>,
-    /// Fleet mode: the owner and epoch, for the status.
-    pub owner: Option<(String, u64)>,
 }
 
 /// A unit of a stream's work, run in order by its worker.
@@ -286,10 +284,9 @@ pub(crate) struct Engine {
     pub checkpoint_every: u64,
     /// Estimates since the last checkpoint.
     pub since_checkpoint: u64,
-    /// Samples up to this time are replayed without publishing (a takeover).
-    pub silent_until: f64,
-    /// The `seq` of the next published estimate, set once the replay is over.
-    pub pending_seq: Option<u64>,
+    /// A takeover under way: the `seq` of its first published estimate (None: as counted
+    /// here) and the time up to which samples are replayed without publishing.
+    pub resume: Option<(Option<u64>, f64)>,
 }
 
 /// A stream, shared by the receiver, the workers and the status queryable.
@@ -332,8 +329,7 @@ impl StreamShared {
                 epoch: 0,
                 checkpoint_every: 0,
                 since_checkpoint: 0,
-                silent_until: f64::NEG_INFINITY,
-                pending_seq: None,
+                resume: None,
             }),
             stats: Mutex::new(Stats::default()),
             baselines,
@@ -365,13 +361,27 @@ impl StreamShared {
             counts: counts(&s),
             daemon,
             last_estimate: s.last_estimate.clone(),
-            owner: s.owner.as_ref().map(|o| o.0.clone()),
-            epoch: s.owner.as_ref().map(|o| o.1),
+            owner: s.last_estimate.as_ref().and_then(|e| e.owner.clone()),
+            epoch: s.last_estimate.as_ref().and_then(|e| e.epoch),
+        }
+    }
+
+    /// Puts the checkpoint after the last published estimate through the stream's sink
+    /// (nothing before the first estimate); a failure is counted and logged.
+    pub fn put_checkpoint(&self, engine: &mut Engine, handed_over: bool) {
+        let Some(c) = self.checkpoint(engine, handed_over) else {
+            return;
+        };
+        if let Some(out) = engine.sink.as_mut() {
+            if let Err(e) = out.checkpoint(&c) {
+                lock(&self.stats).publish_errors += 1;
+                log_publish_error(&self.name, &mut engine.last_publish_error, &e);
+            }
         }
     }
 
     /// The checkpoint after the last published estimate (none before the first).
-    pub fn checkpoint(&self, engine: &Engine, handed_over: bool) -> Option<Checkpoint> {
+    fn checkpoint(&self, engine: &Engine, handed_over: bool) -> Option<Checkpoint> {
         let s = lock(&self.stats);
         let e = s.last_estimate.as_ref()?;
         Some(Checkpoint {
@@ -440,41 +450,38 @@ impl StreamShared {
                     silent_until,
                 } => {
                     engine.epoch = epoch;
-                    engine.silent_until = silent_until;
-                    engine.pending_seq = next_seq;
+                    engine.resume = Some((next_seq, silent_until));
                     continue;
                 }
                 Job::HandOver(registry) => {
-                    if let Some(c) = self.checkpoint(engine, true) {
-                        if let Some(out) = engine.sink.as_mut() {
-                            if let Err(e) = out.checkpoint(&c) {
-                                log_publish_error(&self.name, &mut engine.last_publish_error, &e);
-                            }
-                        }
-                    }
+                    self.put_checkpoint(engine, true);
                     lock(&registry.retired).add(&self.counts());
                     continue;
                 }
             };
-            if job.t <= engine.silent_until {
-                // Estimated by the previous owner: stepped to rebuild the window, not published.
-                if engine
-                    .monitor
-                    .step(job.t, &job.u, &job.y, false, job.held)
-                    .is_ok()
-                {
-                    let mut s = lock(&self.stats);
-                    s.accepted = s.accepted.saturating_sub(1);
-                    s.replayed += 1;
+            // A takeover: what the previous owner estimated rebuilds the window unpublished;
+            // the first estimate after it continues its `seq` and is fitted, however long it
+            // waited.
+            let mut resumed = false;
+            if let Some((next_seq, silent_until)) = engine.resume {
+                if job.t <= silent_until {
+                    if engine
+                        .monitor
+                        .step(job.t, &job.u, &job.y, false, job.held)
+                        .is_ok()
+                    {
+                        let mut s = lock(&self.stats);
+                        s.accepted = s.accepted.saturating_sub(1);
+                        s.replayed += 1;
+                    }
+                    continue;
                 }
-                continue;
+                if let Some(next) = next_seq {
+                    engine.monitor.resume_at(next);
+                }
+                engine.resume = None;
+                resumed = true;
             }
-            // The first estimate after a takeover is fitted, however long it waited.
-            let resumed = engine.silent_until > f64::NEG_INFINITY || engine.pending_seq.is_some();
-            if let Some(next) = engine.pending_seq.take() {
-                engine.monitor.resume_at(next);
-            }
-            engine.silent_until = f64::NEG_INFINITY;
             done += 1;
             let waited = queued.elapsed();
             let fit = Some(i) == newest || waited < self.catch_up || resumed;
@@ -551,23 +558,13 @@ impl StreamShared {
             s.inadequate_windows += estimate.adequacy.as_ref().is_some_and(|a| !a.adequate) as u64;
             s.mismatch_windows += (estimate.fault.kind == Some(FaultKind::Mismatch)) as u64;
             s.deferred_searches += estimator.deferred_searches() - deferred_before;
-            if let Some(o) = &engine.owner {
-                s.owner = Some((o.clone(), engine.epoch));
-            }
             s.last_estimate = Some(estimate);
             drop(s);
             if engine.checkpoint_every > 0 {
                 engine.since_checkpoint += 1;
                 if engine.since_checkpoint >= engine.checkpoint_every {
                     engine.since_checkpoint = 0;
-                    if let (Some(c), Some(out)) =
-                        (self.checkpoint(engine, false), engine.sink.as_mut())
-                    {
-                        if let Err(e) = out.checkpoint(&c) {
-                            lock(&self.stats).publish_errors += 1;
-                            log_publish_error(&self.name, &mut engine.last_publish_error, &e);
-                        }
-                    }
+                    self.put_checkpoint(engine, false);
                 }
             }
         }
