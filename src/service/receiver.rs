@@ -134,6 +134,10 @@ pub(super) enum Parsed {
 }
 
 impl Parsed {
+    pub(super) fn is_measurement(&self) -> bool {
+        matches!(self, Parsed::Measurement(_))
+    }
+
     pub(super) fn t(&self) -> f64 {
         match self {
             Parsed::Input(i) => i.t,
@@ -178,31 +182,30 @@ impl Receiver {
         };
         if let Some(f) = &self.fleet {
             if !f.membership.owns(id) {
-                // Another daemon's stream: dropped unparsed (its owner estimates it). Its id is
-                // kept, so that a takeover can start as soon as its owner leaves.
+                // Another daemon's stream: dropped unparsed (its owner estimates it). Its last
+                // payloads are kept, so that a takeover can start at once when its owner leaves.
                 self.registry
                     .fleet
                     .not_owned
                     .fetch_add(1, Ordering::Relaxed);
                 let cap = self.replay_len();
-                if sample.payload().len() > self.config.max_payload_bytes {
+                let payload = sample.payload();
+                if payload.len() > self.config.max_payload_bytes {
                     return;
                 }
-                if let Some(ring) = self.others.get_mut(id) {
-                    ring.push(
-                        kind == Kind::Measurement,
-                        sample.payload().to_bytes().into_owned(),
-                        cap,
-                    );
-                } else if self.others.len() < self.config.max_streams {
-                    let mut ring = Ring::default();
-                    ring.push(
-                        kind == Kind::Measurement,
-                        sample.payload().to_bytes().into_owned(),
-                        cap,
-                    );
-                    self.others.insert(id.to_string(), ring);
+                if !self.others.contains_key(id) {
+                    if self.others.len() >= self.config.max_streams {
+                        return;
+                    }
+                    // The id is copied once per stream, not per sample.
+                    self.others.insert(id.to_string(), Ring::default());
                 }
+                let ring = self.others.get_mut(id).expect("just made");
+                ring.push(
+                    kind == Kind::Measurement,
+                    payload.to_bytes().into_owned(),
+                    cap,
+                );
                 return;
             }
         }
@@ -373,28 +376,21 @@ impl Receiver {
         let Some(waiting) = self.streams.get_mut(id).and_then(|s| s.recovering.take()) else {
             return;
         };
-        let mut samples: Vec<(u8, Parsed)> = Vec::new();
-        let mut cached = 0u64;
+        let mut samples: Vec<Parsed> = Vec::new();
         for (kind, list) in [
             (Kind::Input, &rec.inputs),
             (Kind::Measurement, &rec.measurements),
         ] {
-            for payload in list {
-                if let Ok(p) = self.parse_payload(kind, payload) {
-                    cached += 1;
-                    samples.push((kind as u8, p));
-                }
-            }
+            samples.extend(list.iter().filter_map(|p| self.parse_payload(kind, p).ok()));
         }
-        samples.extend(waiting.into_iter().map(|p| {
-            let k = match p {
-                Parsed::Input(_) => Kind::Input,
-                Parsed::Measurement(_) => Kind::Measurement,
-            };
-            (k as u8, p)
-        }));
+        let cached = samples.len() as u64;
+        samples.extend(waiting);
         // Inputs first at equal times, so that a measurement finds its input at once.
-        samples.sort_by(|a, b| a.1.t().total_cmp(&b.1.t()).then(a.0.cmp(&b.0)));
+        samples.sort_by(|a, b| {
+            a.t()
+                .total_cmp(&b.t())
+                .then(a.is_measurement().cmp(&b.is_measurement()))
+        });
         let (next_seq, epoch, silent_until) = match &rec.checkpoint {
             Some(c) => (Some(c.seq + 1), c.epoch + 1, c.t),
             None => (None, 0, f64::NEG_INFINITY),
@@ -416,7 +412,7 @@ impl Receiver {
             .recovered_samples
             .fetch_add(cached, Ordering::Relaxed);
         let (mut last_in, mut last_meas) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
-        for (_, p) in samples {
+        for p in samples {
             let last = match &p {
                 Parsed::Input(_) => &mut last_in,
                 Parsed::Measurement(_) => &mut last_meas,
