@@ -112,16 +112,20 @@ fn cpu_seconds(pid: u32) -> f64 {
     (tick(11) + tick(12)) / 100.0
 }
 
-/// Peak resident set (VmHWM) of a process, MB.
-fn peak_rss_mb(pid: u32) -> f64 {
+/// A `/proc/<pid>/status` memory field (`VmHWM`, `VmRSS`) of a process, MB; NaN if unreadable.
+fn status_mb(pid: u32, field: &str) -> f64 {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
     status
         .lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
+        .find_map(|l| l.strip_prefix(field)?.strip_prefix(':'))
+        .and_then(|rest| rest.split_whitespace().next())
         .and_then(|kb| kb.parse::<f64>().ok())
-        .map(|kb| kb / 1024.0)
-        .unwrap_or(f64::NAN)
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// Peak resident set (VmHWM) of a process, MB.
+fn peak_rss_mb(pid: u32) -> f64 {
+    status_mb(pid, "VmHWM")
 }
 
 fn quantile(sorted: &[f64], q: f64) -> f64 {
@@ -777,16 +781,6 @@ fn sse_reader(
     })
 }
 
-fn resident_mb(pid: u32) -> f64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmRSS:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|kb| kb.parse::<f64>().ok())
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
 async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
     let steps = Arc::new(synthetic_steps(seconds));
     let zport = free_local_port().unwrap();
@@ -946,7 +940,7 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
     tokio::time::sleep(Duration::from_millis(500)).await;
     let (t0, c0) = cpu_mark.expect("the run is longer than the warm-up");
     let share = (cpu_seconds(pid) - c0) / t0.elapsed().as_secs_f64();
-    let (rss, hwm) = (resident_mb(pid), peak_rss_mb(pid));
+    let (rss, hwm) = (status_mb(pid, "VmRSS"), peak_rss_mb(pid));
     let behind = start.elapsed().as_secs_f64() - seconds;
     let b = *batches.lock().unwrap();
     println!(

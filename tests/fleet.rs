@@ -64,6 +64,28 @@ async fn statuses(session: &zenoh::Session) -> Vec<kfml::service::stream::Daemon
         .unwrap()
 }
 
+/// The ids of the daemons that answer.
+async fn live_zids(session: &zenoh::Session) -> HashSet<String> {
+    statuses(session).await.into_iter().map(|s| s.zid).collect()
+}
+
+/// Waits for a SIGTERMed daemon to exit, with status 0, within 5 s.
+fn exits_cleanly(d: &mut DaemonProc) {
+    let status = d.wait_exit(Duration::from_secs(5));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "SIGTERM exit: {status:?}"
+    );
+}
+
+/// The one daemon of `before` that no longer answers.
+fn gone(before: &HashSet<String>, after: &HashSet<String>) -> String {
+    let mut gone = before.difference(after);
+    let zid = gone.next().expect("one daemon gone").clone();
+    assert!(gone.next().is_none(), "more than one daemon gone");
+    zid
+}
+
 /// Waits until `n` daemons answer and each sees `n` members.
 async fn wait_members(session: &zenoh::Session, n: usize) {
     let start = Instant::now();
@@ -204,25 +226,13 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
 
     // 1. SIGKILL the first daemon 6 s in.
     tokio::time::sleep_until(at(6.0).into()).await;
-    let before_kill: HashSet<String> = statuses(&watcher)
-        .await
-        .into_iter()
-        .map(|s| s.zid)
-        .collect();
+    let before_kill = live_zids(&watcher).await;
     daemons[0].sigkill();
     let kill_at = Instant::now();
     tokio::time::sleep(Duration::from_millis(300)).await;
     wait_members(&watcher, 2).await;
-    let after_kill: HashSet<String> = statuses(&watcher)
-        .await
-        .into_iter()
-        .map(|s| s.zid)
-        .collect();
-    let killed = before_kill
-        .difference(&after_kill)
-        .next()
-        .expect("one daemon gone")
-        .clone();
+    let after_kill = live_zids(&watcher).await;
+    let killed = gone(&before_kill, &after_kill);
     assert!(zids.contains(&killed));
 
     // 2. Start it again 12 s in: a new member, which takes its share back.
@@ -233,29 +243,13 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
 
     // 3. SIGTERM the second daemon 20 s in: a clean hand-over.
     tokio::time::sleep_until(at(20.0).into()).await;
-    let before_term: HashSet<String> = statuses(&watcher)
-        .await
-        .into_iter()
-        .map(|s| s.zid)
-        .collect();
+    let before_term = live_zids(&watcher).await;
     daemons[1].sigterm();
     let term_at = Instant::now();
-    let status = daemons[1].wait_exit(Duration::from_secs(5));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "SIGTERM exit: {status:?}"
-    );
+    exits_cleanly(&mut daemons[1]);
     wait_members(&watcher, 2).await;
-    let after_term: HashSet<String> = statuses(&watcher)
-        .await
-        .into_iter()
-        .map(|s| s.zid)
-        .collect();
-    let termed = before_term
-        .difference(&after_term)
-        .next()
-        .expect("one daemon gone")
-        .clone();
+    let after_term = live_zids(&watcher).await;
+    let termed = gone(&before_term, &after_term);
 
     // 4. The rest of a rolling restart: the SIGTERMed daemon's replacement joins, then the
     //    last original daemon is SIGTERMed and replaced, one at a time; every daemon of the
@@ -265,11 +259,7 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
     wait_members(&watcher, 3).await;
     tokio::time::sleep_until(at(24.0).into()).await;
     daemons[2].sigterm();
-    let status = daemons[2].wait_exit(Duration::from_secs(5));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "SIGTERM exit: {status:?}"
-    );
+    exits_cleanly(&mut daemons[2]);
     wait_members(&watcher, 2).await;
     old.push(std::mem::replace(&mut daemons[2], daemon(port)));
     dump.0.lock().unwrap().push(daemons[2].stderr.clone());
