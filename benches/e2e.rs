@@ -5,7 +5,7 @@
 //!     cargo bench --bench e2e -- latency [--seconds S]
 //!     cargo bench --bench e2e -- floor [--seconds S]
 //!     cargo bench --bench e2e -- capacity [--streams 100,200,400,...] [--seconds S] [--stagger]
-//!     cargo bench --bench e2e -- dashboard [--streams K] [--seconds S] [--all-outputs | --no-model]
+//!     cargo bench --bench e2e -- dashboard [--streams K] [--seconds S] [--all-outputs | --no-model] [--source estimates]
 //!
 //! `latency`: one stream of case a at 10 Hz published by this process; for every measurement,
 //! the time from its `put` to the receipt of its estimate, and the same minus the estimate's own
@@ -29,11 +29,14 @@
 //! CPU share and peak RSS (VmHWM) and the publisher's CPU share, the change-point searches the
 //! daemon deferred, and how long after case a's fault the sampled streams named θ and σ.
 //!
-//! `dashboard [--streams K] [--seconds S] [--all-outputs | --no-model]`: `kfml dashboard
+//! `dashboard [--streams K] [--seconds S] [--all-outputs | --no-model] [--source estimates]`: `kfml dashboard
 //! --model …` (with `--outputs all`, or without a model) as a child process fed by this process,
 //! which plays a daemon and its robots: K streams (default 1000) at 10 Hz, spread over the sample
 //! period, each step an input, a measurement and the estimate the estimator made of case a's
-//! simulated data (≈ 3.7 kB with its smoothed window) — the daemon itself is out of the budget.
+//! simulated data (≈ 3.7 kB with its smoothed window), and every 100 ms the digest of those
+//! estimates on `kfml/@digest/bench` (through the daemon's own digest publisher), which the
+//! dashboard reads (`--source estimates`: it subscribes to the estimates instead) — the daemon
+//! itself is out of the budget.
 //! Two Server-Sent Events clients read the fleet view's and one stream view's push channels, as
 //! a page would. Prints the dashboard's CPU share after a 10 s warm-up and its RSS, and the
 //! latency from an estimate's `put` to its arrival in each push channel. `--client`: the
@@ -719,6 +722,8 @@ struct Step {
     input: String,
     measurement: String,
     estimate: (String, String),
+    /// The estimate itself, for the digest.
+    value: kfml_core::wire::Estimate,
 }
 
 /// Case a's estimates over `seconds` (one stream, seed 1) as payload templates.
@@ -752,6 +757,7 @@ fn synthetic_steps(seconds: f64) -> Vec<Step> {
                 })
                 .unwrap(),
                 estimate: (a.to_string(), b.to_string()),
+                value: e,
             }
         })
         .collect()
@@ -789,6 +795,9 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
     // `--client`: the dashboard a Zenoh client connecting to this process (which listens),
     // instead of a listening peer.
     let client = std::env::args().any(|a| a == "--client");
+    // `--source estimates`: the dashboard subscribes to every estimate instead of the digest
+    // this process puts as a daemon does.
+    let digest = !std::env::args().any(|a| a == "estimates" || a == "--source=estimates");
     let endpoint = format!("tcp/127.0.0.1:{zport}");
     let zenoh_flags: Vec<&str> = if client {
         vec!["-m", "client", "-e", &endpoint]
@@ -808,6 +817,7 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
         .args(outputs.map(|o| format!("--outputs={o}")))
         .args(&zenoh_flags)
         .arg("--no-multicast-scouting")
+        .args((!digest).then_some("--source=estimates"))
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
         .spawn()
@@ -840,9 +850,33 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
         }
         pubs.push(three);
     }
+    let names = vec!["theta".to_string(), "sigma".to_string()];
+    let outputs_names = vec!["encoder".to_string(), "tachometer".to_string()];
+    let digest_key = "kfml/@digest/bench".to_string();
+    let digests = digest.then(|| {
+        let buffer = Arc::new(kfml::service::digest::DigestBuffer::new(
+            "bench",
+            names,
+            outputs_names,
+        ));
+        kfml::service::digest::DigestPublisher::start(
+            session.clone(),
+            digest_key.clone(),
+            buffer,
+            Duration::from_millis(kfml::config::DEFAULT_DIGEST_MS),
+        )
+    });
     // The dashboard's subscription has reached this session.
+    let watched = if digest {
+        session.declare_publisher(digest_key).await.unwrap()
+    } else {
+        session
+            .declare_publisher("kfml/robot-0/estimate")
+            .await
+            .unwrap()
+    };
     let deadline = Instant::now() + Duration::from_secs(20);
-    while !pubs[0][2].matching_status().await.unwrap().matching() {
+    while !watched.matching_status().await.unwrap().matching() {
         assert!(Instant::now() < deadline, "the dashboard did not subscribe");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
@@ -905,8 +939,13 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
     }
 
     println!(
-        "dashboard{}: {k} streams at 10 Hz for {seconds} s (input, measurement, estimate of {} B \
+        "dashboard{}{}: {k} streams at 10 Hz for {seconds} s (input, measurement, estimate of {} B \
          per step and stream), staggered over the 100 ms period",
+        if digest {
+            " (from the digest)"
+        } else {
+            " --source estimates"
+        },
         match outputs {
             Some("all") => " --model --outputs all",
             Some(_) if client => " --model (--outputs viewed) -m client",
@@ -931,6 +970,9 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
                 let payload = format!("{}{}{}", step.estimate.0, ids[i], step.estimate.1);
                 put_at.lock().unwrap()[i][seq] = wall_ms();
                 est.put(payload).await.unwrap();
+                if let Some(d) = &digests {
+                    d.buffer().push(&ids[i], &step.value);
+                }
             }
         }
         if cpu_mark.is_none() && wall_ms() >= warmup_ms {
@@ -970,6 +1012,9 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
     );
     let _ = child.kill();
     let _ = child.wait();
+    if let Some(d) = digests {
+        d.stop();
+    }
     drop(pubs);
     let _ = session.close().await;
 }

@@ -23,6 +23,10 @@
 //!   (the newest window wins) (default 200: bursts are absorbed, latency under overload stays bounded by it);
 //! - `search_defer_ms` — a measurement that has waited this long when its alarm window comes
 //!   up defers the change-point search to a later alarm window (default 20);
+//! - `digest_ms` — every this many ms the daemon puts its digest on `<prefix>/@digest/<zid>`:
+//!   every estimate of the period without its smoothed window, in one message per 250 streams
+//!   (and 20 ms after a change of a fault decision); 0 = no digest (default 100; see
+//!   [`crate::service::digest`]);
 //! - `drain_timeout_ms` — at shutdown, how long queued and in-flight fits may take to finish
 //!   and publish; what is left then is dropped and counted (default 1000, so that `kfml serve`
 //!   exits within 2 s of SIGTERM);
@@ -75,6 +79,8 @@ pub const DEFAULT_MAX_QUEUE: usize = 100_000;
 pub const DEFAULT_CATCH_UP_MS: u64 = 200;
 /// Default `search_defer_ms`: a tenth of the default `catch_up_ms`.
 pub const DEFAULT_SEARCH_DEFER_MS: u64 = 20;
+/// Default `digest_ms`.
+pub const DEFAULT_DIGEST_MS: u64 = 100;
 /// Default `drain_timeout_ms`.
 pub const DEFAULT_DRAIN_TIMEOUT_MS: u64 = 1000;
 /// Default `idle_timeout_ms` (10 minutes).
@@ -136,6 +142,8 @@ pub struct ConfigFile {
     pub catch_up_ms: Option<u64>,
     /// How long a queued measurement may wait and still run its change-point search, ms.
     pub search_defer_ms: Option<u64>,
+    /// `digest_ms`.
+    pub digest_ms: Option<u64>,
     /// Time allowed at shutdown for in-flight fits, ms.
     pub drain_timeout_ms: Option<u64>,
     /// Idle time after which a stream is evicted, ms (0 = never).
@@ -245,6 +253,10 @@ pub struct ServeArgs {
     /// before latency).
     #[arg(long)]
     pub search_defer_ms: Option<u64>,
+    /// Every this many ms, put the digest of the period's estimates on `<prefix>/@digest/<zid>`
+    /// (0 = none).
+    #[arg(long)]
+    pub digest_ms: Option<u64>,
     /// At shutdown, how long (ms) queued and in-flight fits may take; the rest is dropped.
     #[arg(long)]
     pub drain_timeout_ms: Option<u64>,
@@ -323,6 +335,8 @@ pub struct ServeConfig {
     pub catch_up: Duration,
     /// How long a queued measurement may wait and still run its change-point search.
     pub search_defer: Duration,
+    /// The digest's period (None: no digest).
+    pub digest: Option<Duration>,
     /// Time allowed at shutdown for in-flight fits.
     pub drain_timeout: Duration,
     /// Idle time after which a stream is evicted (None = never).
@@ -361,6 +375,7 @@ impl ServeConfig {
             workers: cores(),
             catch_up: Duration::from_millis(DEFAULT_CATCH_UP_MS),
             search_defer: Duration::from_millis(DEFAULT_SEARCH_DEFER_MS),
+            digest: Some(Duration::from_millis(DEFAULT_DIGEST_MS)),
             drain_timeout: Duration::from_millis(DEFAULT_DRAIN_TIMEOUT_MS),
             idle_timeout: Some(Duration::from_millis(DEFAULT_IDLE_TIMEOUT_MS)),
             on_time_reset: OnTimeReset::default(),
@@ -433,6 +448,9 @@ impl ServeConfig {
         }
         if let Some(v) = args.search_defer_ms.or(file.search_defer_ms) {
             c.search_defer = Duration::from_millis(v);
+        }
+        if let Some(v) = args.digest_ms.or(file.digest_ms) {
+            c.digest = (v > 0).then(|| Duration::from_millis(v));
         }
         if let Some(v) = args.drain_timeout_ms.or(file.drain_timeout_ms) {
             c.drain_timeout = Duration::from_millis(v);
@@ -611,6 +629,17 @@ mod tests {
         assert_eq!(c.search_defer, Duration::from_millis(5));
         let file = ConfigFile::from_json(r#"{"search_defer_ms": 7}"#, "kfml.json").unwrap();
         assert_eq!(file.search_defer_ms, Some(7));
+    }
+
+    #[test]
+    fn digest_from_the_default_the_file_and_the_flag() {
+        let cfg = repo("config/kfml.json");
+        let c = ServeConfig::from_args(&args(&["-c", &cfg])).unwrap();
+        assert_eq!(c.digest, Some(Duration::from_millis(100)));
+        let c = ServeConfig::from_args(&args(&["-c", &cfg, "--digest-ms", "0"])).unwrap();
+        assert_eq!(c.digest, None);
+        let file = ConfigFile::from_json(r#"{"digest_ms": 250}"#, "kfml.json").unwrap();
+        assert_eq!(file.digest_ms, Some(250));
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! `kfml dashboard`: the fleet live in a browser. A Zenoh client of the daemon's keys
-//! (`<prefix>/*/estimate`, `…/fault`, `…/baseline`; with `--model` also the viewed streams' or
+//! (the daemons' digests `<prefix>/@digest/*`, or with `--source estimates` every
+//! `<prefix>/*/estimate`; `…/fault`, `…/baseline`; with `--model` also the viewed streams' or
 //! every stream's `…/measurement`, and `…/input` where D is not zero, for the outputs) and an
 //! HTTP server (axum) of one page, its script and style (embedded in the binary, no build step)
 //! and a small JSON API.
@@ -42,7 +43,7 @@ use tokio::sync::watch;
 
 use kfml_core::keys::{validate_prefix, Keys, DEFAULT_PREFIX};
 use kfml_core::model::Model;
-use kfml_core::wire::{FaultEvent, InputSample, MeasurementSample};
+use kfml_core::wire::{Digest, FaultEvent, InputSample, MeasurementSample};
 use kfml_io::zenoh_args::ZenohArgs;
 
 use state::{wall_ms, BaselineView, Cursor, Fleet, Row, StatusView};
@@ -69,6 +70,11 @@ pub struct DashboardArgs {
     /// or `all` (every stream's outputs in the history, twice the traffic of the estimates).
     #[arg(long, value_enum, default_value = "viewed")]
     pub outputs: Outputs,
+    /// Where the estimates come from: `digest` — each daemon's digest on `<prefix>/@digest/*`
+    /// (every estimate, a few messages a second per daemon) — or `estimates`, every
+    /// `<prefix>/*/estimate` (for daemons run with `digest_ms: 0`; one message per estimate).
+    #[arg(long, value_enum, default_value = "digest")]
+    pub source: Source,
     /// Seconds of history kept per stream (the last 600 points at full rate, older ones one per
     /// second).
     #[arg(long, value_name = "S", default_value_t = 300.0)]
@@ -93,6 +99,15 @@ pub enum Outputs {
     All,
 }
 
+/// Where the dashboard takes the estimates from (`--source`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Source {
+    /// The daemons' digests, `<prefix>/@digest/*`.
+    Digest,
+    /// Every estimate, `<prefix>/*/estimate`.
+    Estimates,
+}
+
 /// The dashboard's resolved settings.
 #[derive(Debug)]
 pub struct DashboardOptions {
@@ -104,6 +119,8 @@ pub struct DashboardOptions {
     pub model: Option<Arc<Model>>,
     /// Whose measurements to receive.
     pub outputs: Outputs,
+    /// Where the estimates come from.
+    pub source: Source,
     /// History per stream, seconds.
     pub history_s: f64,
     /// Push interval.
@@ -136,6 +153,7 @@ impl DashboardArgs {
             http: self.http,
             model,
             outputs: self.outputs,
+            source: self.source,
             history_s: self.history_s,
             push: Duration::from_millis(self.push_ms),
             stale_s: self.stale_s,
@@ -152,6 +170,7 @@ impl DashboardOptions {
             http,
             model,
             outputs: Outputs::All,
+            source: Source::Digest,
             history_s: 300.0,
             push: Duration::from_millis(250),
             stale_s: 5.0,
@@ -225,19 +244,36 @@ impl Dashboard {
         let fleet_e = fleet.clone();
         let fault_changed = Arc::new(tokio::sync::Notify::new());
         let notify = fault_changed.clone();
-        let estimates = session
-            .declare_subscriber(keys.all("estimate"))
-            .callback(move |sample| {
-                if let Some(e) = state::parse_estimate(&sample.payload().to_bytes()) {
-                    let changed = fleet_e.lock().expect("fleet lock").estimate(e, wall_ms());
-                    if changed {
-                        fault_changed.notify_waiters();
+        let estimates = match opts.source {
+            Source::Estimates => session
+                .declare_subscriber(keys.all("estimate"))
+                .callback(move |sample| {
+                    if let Some(e) = state::parse_estimate(&sample.payload().to_bytes()) {
+                        let changed = fleet_e.lock().expect("fleet lock").estimate(e, wall_ms());
+                        if changed {
+                            fault_changed.notify_waiters();
+                        }
                     }
-                }
-            })
-            .await
-            .map_err(anyhow::Error::from_boxed)
-            .context("cannot subscribe to the estimates")?;
+                })
+                .await
+                .map_err(anyhow::Error::from_boxed)
+                .context("cannot subscribe to the estimates")?,
+            Source::Digest => session
+                .declare_subscriber(keys.digests())
+                .callback(move |sample| {
+                    // Parsed before the lock is taken: the page's handlers wait on it.
+                    let d = serde_json::from_slice::<Digest>(&sample.payload().to_bytes());
+                    if let Ok(d) = d {
+                        let changed = fleet_e.lock().expect("fleet lock").digest(&d, wall_ms());
+                        if changed {
+                            fault_changed.notify_waiters();
+                        }
+                    }
+                })
+                .await
+                .map_err(anyhow::Error::from_boxed)
+                .context("cannot subscribe to the digests")?,
+        };
         let needs_input = fleet.lock().expect("fleet lock").needs_input();
         let mut subscribers = vec![
             estimates,

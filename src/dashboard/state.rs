@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use kfml_core::detect::FaultKind;
 use kfml_core::model::Model;
-use kfml_core::wire::{FaultEvent, InputSample, MeasurementSample};
+use kfml_core::wire::{BaselineStatus, Digest, FaultEvent, InputSample, MeasurementSample};
 
 /// Points kept at full rate per stream (60 s at 10 Hz).
 pub const RECENT_POINTS: usize = 600;
@@ -151,6 +151,39 @@ pub fn parse_estimate(bytes: &[u8]) -> Option<EstimateView> {
         }
     }
     serde_json::from_slice(bytes).ok()
+}
+
+/// One estimate as [`Fleet`] takes it in, borrowed from an [`EstimateView`] or a digest's point.
+struct Update<'a> {
+    stream: &'a str,
+    t: f64,
+    seq: u64,
+    /// Parameter names, the order of `p` and `s`.
+    names: &'a [String],
+    p: &'a [f64],
+    s: &'a [Option<f64>],
+    x: &'a [f64],
+    /// `none`, `parameter` or `mismatch`.
+    fault: &'static str,
+    /// The named parameters.
+    named: &'a [String],
+    since: Option<f64>,
+    onset: Option<f64>,
+    adequate: Option<bool>,
+    alpha: Option<f64>,
+    /// NIS, then whiteness per output (empty without adequacy).
+    pv: &'a [f64],
+    baseline: &'a str,
+}
+
+/// A baseline status as the estimate writes it (`nominal` for the absent field).
+fn baseline_name(b: BaselineStatus) -> &'static str {
+    match b {
+        BaselineStatus::Nominal => "nominal",
+        BaselineStatus::Learning => "learning",
+        BaselineStatus::Learnt => "learnt",
+        BaselineStatus::File => "file",
+    }
 }
 
 /// The fault state of a row: `none`, `parameter` or `mismatch`.
@@ -624,16 +657,84 @@ impl Fleet {
     /// unless the stream's clock started over. True when the stream's fault state changed (the
     /// push channels then go before their next tick).
     pub fn estimate(&mut self, e: EstimateView, w: f64) -> bool {
+        let names: Vec<String> = e.parameters.keys().cloned().collect();
+        let p: Vec<f64> = e.parameters.values().copied().collect();
+        let s: Vec<Option<f64>> = e.std.values().copied().collect();
+        let pv: Vec<f64> = match &e.adequacy {
+            Some(a) => std::iter::once(a.nis.p_value)
+                .chain(a.whiteness.values().map(|w| w.p_value))
+                .collect(),
+            None => vec![],
+        };
+        self.update(
+            Update {
+                stream: &e.stream,
+                t: e.t,
+                seq: e.seq,
+                names: &names,
+                p: &p,
+                s: &s,
+                x: &e.state.x,
+                fault: fault_state(&e.fault),
+                named: &e.fault.parameters,
+                since: e.fault.since,
+                onset: e.fault.onset,
+                adequate: e.adequacy.as_ref().map(|a| a.adequate),
+                alpha: e.adequacy.as_ref().map(|a| a.alpha),
+                pv: &pv,
+                baseline: e.baseline.as_deref().unwrap_or("nominal"),
+            },
+            w,
+        )
+    }
+
+    /// Takes in every estimate of a daemon's digest (received at wall time `w`). True when a
+    /// stream's fault state changed.
+    pub fn digest(&mut self, d: &Digest, w: f64) -> bool {
+        let mut changed = false;
+        for s in &d.streams {
+            for pt in &s.points {
+                let f = pt.fault.as_ref();
+                changed |= self.update(
+                    Update {
+                        stream: &s.stream,
+                        t: pt.t,
+                        seq: pt.seq,
+                        names: &d.parameters,
+                        p: &pt.p,
+                        s: &pt.std,
+                        x: &pt.x,
+                        fault: match f.map(|f| f.kind) {
+                            None => "none",
+                            Some(Some(FaultKind::Mismatch)) => "mismatch",
+                            Some(_) => "parameter",
+                        },
+                        named: f.map_or(&[][..], |f| &f.parameters),
+                        since: f.and_then(|f| f.since),
+                        onset: f.and_then(|f| f.onset),
+                        adequate: pt.adequate,
+                        alpha: pt.adequate.and(d.alpha),
+                        pv: pt.pv.as_deref().unwrap_or(&[]),
+                        baseline: baseline_name(pt.baseline),
+                    },
+                    w,
+                );
+            }
+        }
+        changed
+    }
+
+    fn update(&mut self, e: Update<'_>, w: f64) -> bool {
         self.version += 1;
         let version = self.version;
         let history_s = self.history_s;
         let output = self.output.as_ref();
-        if let Some(a) = &e.adequacy {
-            self.alpha = Some(a.alpha);
+        if let Some(a) = e.alpha {
+            self.alpha = Some(a);
         }
-        let names: Vec<&String> = e.parameters.keys().collect();
-        let tests = e.adequacy.as_ref().map_or(0, |a| a.whiteness.len() + 1);
-        if !self.streams.contains_key(&e.stream) {
+        let names = e.names;
+        let tests = if e.adequate.is_some() { e.pv.len() } else { 0 };
+        if !self.streams.contains_key(e.stream) {
             let outputs: Vec<String> = match output {
                 Some(o) => o.model().outputs.clone(),
                 None => vec![],
@@ -645,7 +746,7 @@ impl Fleet {
                         o.model()
                             .parameters
                             .iter()
-                            .find(|p| &p.name == *n)
+                            .find(|p| &p.name == n)
                             .map(|p| p.nominal)
                     })
                 })
@@ -663,10 +764,10 @@ impl Fleet {
             };
             let stream = Stream {
                 row: Row {
-                    id: e.stream.clone(),
+                    id: e.stream.to_string(),
                     t: f64::NAN,
                     seq: 0,
-                    names: names.iter().map(|n| n.to_string()).collect(),
+                    names: names.iter().cloned().collect(),
                     p: vec![],
                     s: vec![],
                     fault: "none",
@@ -691,9 +792,9 @@ impl Fleet {
                 measurements: VecDeque::new(),
                 inputs: VecDeque::new(),
             };
-            self.streams.insert(e.stream.clone(), stream);
+            self.streams.insert(e.stream.to_string(), stream);
         }
-        let stream = self.streams.get_mut(&e.stream).expect("inserted");
+        let stream = self.streams.get_mut(e.stream).expect("inserted");
         // A duplicate or an old status reply is no newer in seq nor in t; a restarted daemon
         // starts seq over (t goes on), a stream's restarted clock starts t over (seq goes on);
         // after a silence of OLD_REPLY_MS anything starts the stream afresh.
@@ -705,15 +806,12 @@ impl Fleet {
             return false;
         }
         let l = stream.history.layout;
-        if l.params != e.parameters.len() {
+        if l.params != e.p.len() || e.s.len() != e.p.len() {
             return false; // another model's stream under the same id: not mixed into the plots
         }
-        let p: Vec<f64> = e.parameters.values().copied().collect();
-        let s: Vec<Option<f64>> = e.std.values().copied().collect();
-        let fault = fault_state(&e.fault);
+        let fault = e.fault;
         let mask = e
-            .fault
-            .parameters
+            .named
             .iter()
             .filter_map(|n| stream.row.names.iter().position(|m| m == n))
             .fold(0u32, |m, i| m | (1 << i.min(31)));
@@ -736,25 +834,19 @@ impl Fleet {
                 .find(|(t, _)| *t <= e.t)
                 .map(|(_, u)| u.clone())
         });
-        let yh = output.and_then(|o| o.output(&p, &e.state.x, u.as_deref()));
+        let yh = output.and_then(|o| o.output(e.p, e.x, u.as_deref()));
 
         let mut vals = Vec::with_capacity(l.stride());
-        vals.extend(p.iter().map(|&v| v as f32));
-        vals.extend(s.iter().map(|v| v.map_or(f32::NAN, |v| v as f32)));
+        vals.extend(e.p.iter().map(|&v| v as f32));
+        vals.extend(e.s.iter().map(|v| v.map_or(f32::NAN, |v| v as f32)));
         vals.push(match fault {
             "parameter" => 1.0,
             "mismatch" => 2.0,
             _ => 0.0,
         });
         vals.push(mask as f32);
-        let pv: Vec<f32> = match &e.adequacy {
-            Some(a) => std::iter::once(a.nis.p_value)
-                .chain(a.whiteness.values().map(|w| w.p_value))
-                .map(|v| v as f32)
-                .collect(),
-            None => vec![],
-        };
-        vals.extend((0..l.tests).map(|i| pv.get(i).copied().unwrap_or(f32::NAN)));
+        let pv = if e.adequate.is_some() { e.pv } else { &[] };
+        vals.extend((0..l.tests).map(|i| pv.get(i).map_or(f32::NAN, |&v| v as f32)));
         for i in 0..l.outputs {
             let y = meas.as_ref().and_then(|m| m.1.get(i).copied());
             vals.push(y.map_or(f32::NAN, |v| v as f32));
@@ -765,8 +857,7 @@ impl Fleet {
         }
         stream.history.push(e.t, vals);
 
-        let baseline = e.baseline.unwrap_or_else(|| "nominal".into());
-        if baseline == "learning" || baseline == "nominal" {
+        if e.baseline == "learning" || e.baseline == "nominal" {
             stream.reference = None;
         }
         let row = &mut stream.row;
@@ -775,20 +866,26 @@ impl Fleet {
                 t: e.t,
                 w,
                 fault,
-                fp: e.fault.parameters.clone(),
+                fp: e.named.to_vec(),
             });
         }
         row.t = e.t;
         row.seq = e.seq;
-        row.p = p;
-        row.s = s;
-        let changed = row.fault != fault || row.fp != e.fault.parameters;
+        row.p.clear();
+        row.p.extend_from_slice(e.p);
+        row.s.clear();
+        row.s.extend_from_slice(e.s);
+        let changed = row.fault != fault || row.fp != e.named;
         row.fault = fault;
-        row.fp = e.fault.parameters;
-        row.since = e.fault.since;
-        row.onset = e.fault.onset;
-        row.baseline = baseline;
-        row.adequate = e.adequacy.map(|a| a.adequate);
+        if changed {
+            row.fp = e.named.to_vec();
+        }
+        row.since = e.since;
+        row.onset = e.onset;
+        if row.baseline != e.baseline {
+            row.baseline = e.baseline.to_string();
+        }
+        row.adequate = e.adequate;
         row.w = w;
         stream.count += 1;
         stream.version = version;
@@ -981,6 +1078,47 @@ mod tests {
         ))
         .unwrap();
         Arc::new(Model::from_json(&text, "robot-joint.json").unwrap())
+    }
+
+    #[test]
+    fn a_digest_gives_the_rows_and_points_its_estimates_give() {
+        use crate::service::digest::DigestBuffer;
+        let es = crate::service::digest::tests::estimates(40);
+        let (mut by_estimate, mut by_digest) = (
+            Fleet::new(Some(model()), 300.0),
+            Fleet::new(Some(model()), 300.0),
+        );
+        let m = model();
+        let names = m.parameters.iter().map(|p| p.name.clone()).collect();
+        let buffer = DigestBuffer::new("z1", names, m.outputs.clone());
+        for (i, e) in es.iter().enumerate() {
+            let w = 1000.0 + i as f64;
+            by_estimate.estimate(parse_estimate(&serde_json::to_vec(e).unwrap()).unwrap(), w);
+            buffer.push(&e.stream, e);
+            if i % 7 == 6 || i == es.len() - 1 {
+                for d in buffer.take(&mut 0) {
+                    // Through JSON, as the dashboard receives it.
+                    let d: Digest =
+                        serde_json::from_slice(&serde_json::to_vec(&d).unwrap()).unwrap();
+                    by_digest.digest(&d, w);
+                }
+            }
+        }
+        let rows = |f: &Fleet| {
+            let mut v = serde_json::to_value(f.rows_since(0).0).unwrap();
+            v[0]["w"] = serde_json::Value::Null; // received at different times
+            v
+        };
+        assert_eq!(rows(&by_digest), rows(&by_estimate));
+        let points = |f: &Fleet| {
+            let u = f.stream_update("robot-1", &mut Cursor::default()).unwrap();
+            serde_json::to_value(u).unwrap()["points"].clone()
+        };
+        let p = points(&by_digest);
+        assert_eq!(p["t"].as_array().unwrap().len(), 40);
+        assert_eq!(p, points(&by_estimate));
+        // The adequacy p-values reached the history (the last points are fitted).
+        assert!(p["pv"][0].as_array().unwrap()[39].is_number());
     }
 
     #[test]

@@ -16,6 +16,7 @@ use tracing::{error, info, warn};
 use crate::config::ServeConfig;
 
 use super::baselines::{serve_baselines, serve_relearn, BaselineStore};
+use super::digest::{DigestBuffer, DigestPublisher};
 use super::fleet::{self, CheckpointStore, Membership};
 use super::pool::FitPool;
 use super::receiver::{FleetState, Kind, RateLimit, Receiver};
@@ -52,6 +53,8 @@ pub struct Daemon {
     pub(super) wakeup: Option<wakeup::WakeupLatency>,
     /// Fleet mode's declarations.
     pub(super) fleet: Option<FleetParts>,
+    /// The digest's publisher (with [`Daemon::start`] and `digest_ms` > 0).
+    pub(super) digest: Option<DigestPublisher>,
 }
 
 /// What fleet mode declares: the token, the watch on the other tokens, the checkpoints.
@@ -78,9 +81,22 @@ impl Daemon {
             .await
             .map_err(anyhow::Error::from_boxed)
             .context("cannot open the Zenoh session")?;
-        let sink = Arc::new(ZenohSink::new(session.clone(), &config.prefix));
-        let mut d = Daemon::start_with(config, session, sink).await?;
+        let mut sink = ZenohSink::new(session.clone(), &config.prefix);
+        let digest = config.digest.map(|period| {
+            let zid = session.zid().to_string();
+            let model = &config.model;
+            let names = model.parameters.iter().map(|p| p.name.clone()).collect();
+            let buffer = Arc::new(DigestBuffer::new(&zid, names, model.outputs.clone()));
+            let key = Keys::new(config.prefix.as_str()).digest(&zid);
+            info!(period_ms = period.as_millis() as u64, "digest on {key}");
+            DigestPublisher::start(session.clone(), key, buffer, period)
+        });
+        if let Some(d) = &digest {
+            sink = sink.with_digest(d.buffer().clone());
+        }
+        let mut d = Daemon::start_with(config, session, Arc::new(sink)).await?;
         d.owns_session = true;
+        d.digest = digest;
         Ok(d)
     }
 
@@ -212,6 +228,7 @@ impl Daemon {
             baselines,
             wakeup,
             fleet,
+            digest: None,
         })
     }
 
@@ -235,6 +252,7 @@ impl Daemon {
             baselines,
             wakeup: _wakeup,
             fleet,
+            digest,
         } = self;
         let (fleet_token, fleet_subscribers, fleet_rest, checkpoint_task) = match fleet {
             Some(f) => {
@@ -313,6 +331,12 @@ impl Daemon {
             }
             if let Err(e) = token.undeclare().await {
                 warn!("withdrawing the liveliness token: {e}");
+            }
+        }
+        if let Some(d) = digest {
+            // The drained fits' estimates go out in a last digest.
+            if let Err(e) = tokio::task::spawn_blocking(move || d.stop()).await {
+                warn!("putting the last digest: {e}");
             }
         }
         drop(fleet_rest);

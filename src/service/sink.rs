@@ -16,6 +16,8 @@ use kfml_core::baseline::Baseline;
 use kfml_core::sink::OutputSink;
 use kfml_core::wire::{Checkpoint, Estimate, FaultEvent};
 
+use super::digest::DigestBuffer;
+
 /// Opens the outputs of a stream (called once per stream, from a worker thread).
 pub trait Sink: Send + Sync + 'static {
     /// The outputs of stream `stream`.
@@ -30,7 +32,8 @@ impl<T: OutputSink<Error = anyhow::Error> + Send> StreamSink for T {}
 
 /// Publishes on `<prefix>/<stream>/estimate`, `<prefix>/<stream>/fault`, when a baseline
 /// is learnt `<prefix>/<stream>/baseline`, and in fleet mode `<prefix>/<stream>/checkpoint`; JSON,
-/// `CongestionControl::Block`.
+/// `CongestionControl::Block`. With a [`DigestBuffer`], every estimate also goes into the
+/// daemon's digest.
 ///
 /// Through `Session::put`, not declared publishers: a declared publisher declares its key
 /// expression, i.e. adds an entry to Zenoh's routing tables, and every sample that arrives on
@@ -41,6 +44,7 @@ impl<T: OutputSink<Error = anyhow::Error> + Send> StreamSink for T {}
 pub struct ZenohSink {
     session: zenoh::Session,
     prefix: String,
+    digest: Option<Arc<DigestBuffer>>,
 }
 
 impl ZenohSink {
@@ -49,7 +53,14 @@ impl ZenohSink {
         ZenohSink {
             session,
             prefix: prefix.to_string(),
+            digest: None,
         }
+    }
+
+    /// Also gathers every estimate into `digest`.
+    pub fn with_digest(mut self, digest: Arc<DigestBuffer>) -> ZenohSink {
+        self.digest = Some(digest);
+        self
     }
 
     fn key(&self, stream: &str, suffix: &str) -> Result<KeyExpr<'static>> {
@@ -69,6 +80,7 @@ impl Sink for ZenohSink {
             baseline: self.key(stream, "baseline")?,
             checkpoint: self.key(stream, "checkpoint")?,
             estimate_len: 0,
+            digest: self.digest.clone(),
         }))
     }
 }
@@ -82,6 +94,7 @@ struct ZenohStreamSink {
     /// Length of the last estimate's JSON: the next one is written into a buffer of about that
     /// size at once (≈ 3.5 kB with the smoothed window; grown by doubling it was copied 6 times).
     estimate_len: usize,
+    digest: Option<Arc<DigestBuffer>>,
 }
 
 impl ZenohStreamSink {
@@ -104,12 +117,20 @@ impl OutputSink for ZenohStreamSink {
         let mut json = Vec::with_capacity(self.estimate_len + self.estimate_len / 8 + 64);
         serde_json::to_writer(&mut json, estimate)?;
         self.estimate_len = json.len();
-        self.put(&self.estimate, json)
+        self.put(&self.estimate, json)?;
+        if let Some(d) = &self.digest {
+            d.push(&estimate.stream, estimate);
+        }
+        Ok(())
     }
 
     fn fault(&mut self, event: &FaultEvent) -> Result<()> {
         let json = serde_json::to_vec(event)?;
-        self.put(&self.fault, json)
+        self.put(&self.fault, json)?;
+        if let Some(d) = &self.digest {
+            d.fault_changed();
+        }
+        Ok(())
     }
 
     fn baseline(&mut self, baseline: &Baseline) -> Result<()> {

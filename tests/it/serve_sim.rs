@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use crate::common::*;
 use kfml_core::sim::simulate;
-use kfml_core::wire::FaultEvent;
+use kfml_core::wire::{Digest, FaultEvent};
 use kfml_io::files::load_scenario;
 
 /// Runs sim-publisher to the end against the daemon on `port`.
@@ -130,7 +130,8 @@ async fn case_a_over_two_processes() {
     );
 }
 
-/// Two streams at once: each stream's estimates equal its own clean in-process run.
+/// Two streams at once: each stream's estimates equal its own clean in-process run, and the
+/// daemon's digest carries each of them once, with the estimate's numbers.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_streams_do_not_interfere() {
     // Built (on first use) before the clock starts.
@@ -140,6 +141,16 @@ async fn two_streams_do_not_interfere() {
     let session = connect(daemon.port).await;
     let (_s0, got0) = collect(&session, "kfml/robot-0/estimate").await;
     let (_s1, got1) = collect(&session, "kfml/robot-1/estimate").await;
+    let digests = std::sync::Arc::new(std::sync::Mutex::new(Vec::<Digest>::new()));
+    let sink = digests.clone();
+    let _digest_sub = session
+        .declare_subscriber("kfml/@digest/*")
+        .callback(move |s| {
+            let d = serde_json::from_slice(&s.payload().to_bytes()).expect("digest JSON");
+            sink.lock().unwrap().push(d);
+        })
+        .await
+        .unwrap();
     wait_ready(&session, Duration::from_secs(10)).await;
 
     let port = daemon.port;
@@ -160,6 +171,31 @@ async fn two_streams_do_not_interfere() {
         assert_same_estimates(&est, &want, 1e-9);
         let st = status(&session, &name).await;
         assert_eq!(st.counts.accepted, 315);
+
+        // The digest: every estimate once, in seq order, the same numbers.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let ds = digests.lock().unwrap().clone();
+        assert!(ds.iter().all(|d| d.parameters == ["theta", "sigma"]));
+        assert!(
+            ds.windows(2).all(|w| w[1].seq == w[0].seq + 1),
+            "digest seq contiguous"
+        );
+        let points: Vec<_> = ds
+            .iter()
+            .flat_map(|d| &d.streams)
+            .filter(|s| s.stream == name)
+            .flat_map(|s| &s.points)
+            .collect();
+        assert_eq!(points.len(), 315, "{name}: points in the digests");
+        for (p, e) in points.iter().zip(&est) {
+            assert_eq!((p.seq, p.t), (e.seq, e.t));
+            assert_eq!(p.p, e.parameters.as_slice());
+            assert_eq!(p.std, e.std.as_slice());
+            assert_eq!(p.x, e.state.x);
+            assert_eq!(p.fault.is_some(), e.fault.active);
+            assert_eq!(p.adequate, e.adequacy.as_ref().map(|a| a.adequate));
+        }
+        assert!(points.iter().any(|p| p.fault.is_some()), "case a's fault");
     }
     session.close().await.unwrap();
     daemon.sigterm();

@@ -87,6 +87,16 @@ impl Keys {
         format!("{}/@daemon/*", self.prefix)
     }
 
+    /// `<prefix>/@digest/<zid>`: a daemon's digest of its estimates ([`crate::wire::Digest`]).
+    pub fn digest(&self, zid: &str) -> String {
+        format!("{}/@digest/{zid}", self.prefix)
+    }
+
+    /// `<prefix>/@digest/*`: every daemon's digest.
+    pub fn digests(&self) -> String {
+        format!("{}/@digest/*", self.prefix)
+    }
+
     /// The stream id of a non-wild key `<prefix>/<stream>/<what>` (`what` may span chunks).
     pub fn stream_of<'k>(&self, key: &'k str, what: &str) -> Option<&'k str> {
         let id = key

@@ -81,6 +81,95 @@ pub struct Checkpoint {
     pub handed_over: bool,
 }
 
+/// What one daemon published in the last few tenths of a second, on `<prefix>/@digest/<daemon>`:
+/// every estimate of every stream it owns, each without its smoothed window, its fit details and
+/// its state variances. One message carries thousands of estimates, so a watcher of a whole
+/// fleet (the dashboard) receives a few messages a second instead of one per estimate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Digest {
+    /// The publishing daemon (its Zenoh id).
+    pub daemon: String,
+    /// The daemon's digest counter, from 0, one more per message.
+    pub seq: u64,
+    /// The model's parameter names: the order of every point's `p` and `std`.
+    pub parameters: Vec<String>,
+    /// The model's output names: the order of the whiteness p-values after NIS in `pv`.
+    pub outputs: Vec<String>,
+    /// The level of the adequacy tests, once an estimate carried them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+    /// The streams that had estimates in the period, each once.
+    pub streams: Vec<DigestStream>,
+}
+
+/// One stream's estimates in a [`Digest`], in `seq` order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DigestStream {
+    /// The stream id.
+    pub stream: String,
+    /// The stream's ownership epoch (fleet mode only, as in the estimate).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epoch: Option<u64>,
+    /// The estimates.
+    pub points: Vec<DigestPoint>,
+}
+
+/// One estimate in a [`Digest`]: the estimate's fields a fleet view needs, as arrays in the
+/// digest's name order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DigestPoint {
+    /// Sample time.
+    pub t: f64,
+    /// The estimate's `seq`.
+    pub seq: u64,
+    /// p̂, in the digest's `parameters` order.
+    pub p: Vec<f64>,
+    /// Standard errors, same order, null where not available.
+    pub std: Vec<Option<f64>>,
+    /// The filtered state mean x̂.
+    pub x: Vec<f64>,
+    /// The estimate's `fault` while one is active; absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fault: Option<FaultSummary>,
+    /// The estimate's `adequacy.adequate`; absent where the estimate has no adequacy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adequate: Option<bool>,
+    /// The adequacy p-values: NIS, then whiteness per output in the digest's `outputs` order;
+    /// absent with `adequate`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pv: Option<Vec<f64>>,
+    /// As in the estimate: absent for nominal.
+    #[serde(default, skip_serializing_if = "BaselineStatus::is_nominal")]
+    pub baseline: BaselineStatus,
+    /// As in the estimate: true when the last input was held.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub input_held: bool,
+}
+
+impl DigestPoint {
+    /// The point of `estimate` (its p̂ and std in the estimate's own name order, which is the
+    /// model's).
+    pub fn of(estimate: &Estimate) -> DigestPoint {
+        let fault = &estimate.fault;
+        DigestPoint {
+            t: estimate.t,
+            seq: estimate.seq,
+            p: estimate.parameters.as_slice().to_vec(),
+            std: estimate.std.as_slice().to_vec(),
+            x: estimate.state.x.clone(),
+            fault: fault.active.then(|| fault.clone()),
+            adequate: estimate.adequacy.as_ref().map(|a| a.adequate),
+            pv: estimate.adequacy.as_ref().map(|a| {
+                std::iter::once(a.nis.p_value)
+                    .chain(a.whiteness.values().map(|w| w.p_value))
+                    .collect()
+            }),
+            baseline: estimate.baseline,
+            input_held: estimate.input_held,
+        }
+    }
+}
+
 /// Where the decision's reference stands (an estimate's `baseline`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
