@@ -389,12 +389,124 @@ impl Round {
     }
 }
 
-async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> Round {
+/// Where a capacity run's daemons are.
+#[derive(Clone, Copy, PartialEq)]
+enum Setup {
+    /// One daemon, a peer the publisher and this process connect to (the classic run).
+    Single,
+    /// `n` `kfml serve --fleet`, clients of a zenohd router, as are the publisher (with its
+    /// AdvancedPublisher cache) and this process.
+    Fleet(usize),
+}
+
+/// The zenohd of the fleet runs: `KFML_ZENOHD`, else where `.ci/run` installs it.
+fn zenohd_bin() -> PathBuf {
+    std::env::var_os("KFML_ZENOHD")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(std::env::var_os("HOME").unwrap_or_default())
+                .join(".cache/kfml/zenohd-linger1/bin/zenohd")
+        })
+}
+
+/// A zenohd with the fleet's settings on 127.0.0.1:`port`.
+fn spawn_router(port: u16) -> Child {
+    let bin = zenohd_bin();
+    assert!(
+        bin.exists(),
+        "{} missing: run .ci/run, or set KFML_ZENOHD",
+        bin.display()
+    );
+    Command::new(bin)
+        .arg("-c")
+        .arg(repo("config/fleet-zenohd.json5"))
+        .args([
+            "-l",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--no-multicast-scouting",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn zenohd")
+}
+
+/// A `kfml serve --fleet`, a client of the router on `port`.
+fn spawn_fleet_daemon(port: u16, max_streams: usize) -> Child {
+    Command::new(kfml_bin())
+        .args(["serve", "-c"])
+        .arg(repo("config/kfml.json"))
+        .args(["--fleet", "--zenoh-config"])
+        .arg(repo("config/fleet-zenoh.json5"))
+        .args([
+            "-e",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--no-multicast-scouting",
+        ])
+        .args(["--max-streams", &max_streams.to_string()])
+        .args(
+            std::env::var("KFML_E2E_DAEMON_ARGS")
+                .unwrap_or_default()
+                .split_whitespace(),
+        )
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn kfml serve --fleet")
+}
+
+/// A client session of the router on `port`.
+async fn open_client(port: u16) -> zenoh::Session {
+    let mut args = ZenohArgs::loopback(None, Some(port));
+    args.mode = Some(kfml_io::zenoh_args::Mode::Client);
+    zenoh::open(args.to_config().unwrap())
+        .await
+        .expect("open zenoh session")
+}
+
+/// Waits until `n` daemons answer and each sees `n` members; their Zenoh ids.
+async fn wait_fleet(session: &zenoh::Session, n: usize) -> Vec<String> {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let st = kfml::fleet_cli::statuses(session, "kfml", Duration::from_secs(2))
+            .await
+            .unwrap_or_default();
+        if st.len() == n
+            && st
+                .iter()
+                .all(|s| s.fleet.as_ref().is_some_and(|f| f.members.len() == n))
+        {
+            return st.into_iter().map(|s| s.zid).collect();
+        }
+        assert!(Instant::now() < deadline, "the fleet did not settle at {n}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setup: Setup) -> Round {
     let port = free_local_port().unwrap();
-    let mut daemon = spawn_daemon(port, k + 16);
     let own = free_local_port().unwrap();
-    let session = open(port, Some(own)).await;
-    wait_connected(&session).await;
+    let (mut daemons, router, session) = match setup {
+        Setup::Single => {
+            let d = spawn_daemon(port, k + 16);
+            let session = open(port, Some(own)).await;
+            wait_connected(&session).await;
+            (vec![d], None, session)
+        }
+        Setup::Fleet(n) => {
+            let router = spawn_router(port);
+            let deadline = Instant::now() + Duration::from_secs(10);
+            while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+                assert!(Instant::now() < deadline, "zenohd not listening");
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            let ds: Vec<Child> = (0..n).map(|_| spawn_fleet_daemon(port, k + 16)).collect();
+            let session = open_client(port).await;
+            wait_fleet(&session, n).await;
+            (ds, Some(router), session)
+        }
+    };
     type Seen = HashMap<(String, u64), Instant>;
     let meas: Arc<Mutex<Seen>> = Arc::default();
     let est: Arc<Mutex<Seen>> = Arc::default();
@@ -443,25 +555,28 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
         "{} missing: run `cargo build --release --workspace --bins` first",
         sim.display()
     );
-    let cpu0 = cpu_seconds(daemon.id());
+    let cpu_all = |ds: &[Child]| ds.iter().map(|d| cpu_seconds(d.id())).sum::<f64>();
+    let cpu0 = cpu_all(&daemons);
     let started = Instant::now();
+    let fleet = matches!(setup, Setup::Fleet(_));
+    // Plain publishers, as before the fleet's caches (`KFML_E2E_SIM_CACHE=200` measures the
+    // AdvancedPublisher cache and miss detection too); a fleet needs the cache (200).
+    let cache = std::env::var("KFML_E2E_SIM_CACHE")
+        .unwrap_or_else(|_| if fleet { "200" } else { "0" }.into());
+    let direct = format!("tcp/127.0.0.1:{own}");
     let mut publisher = Command::new(&sim)
         .arg("--scenario")
         .arg(scen)
         .args(["--streams", &k.to_string(), "--speed", "1", "--no-truth"])
         .args(stagger.then_some("--stagger"))
-        // Plain publishers, as before the fleet's caches (`KFML_E2E_SIM_CACHE=200` measures
-        // the AdvancedPublisher cache and miss detection too).
-        .args([
-            "--cache",
-            &std::env::var("KFML_E2E_SIM_CACHE").unwrap_or_else(|_| "0".into()),
-        ])
+        .args(["--cache", &cache])
         .args(["-e", &format!("tcp/127.0.0.1:{port}")])
-        .args([
-            "-e",
-            &format!("tcp/127.0.0.1:{own}"),
-            "--no-multicast-scouting",
-        ])
+        .args(if fleet {
+            vec!["-m", "client"]
+        } else {
+            vec!["-e", &direct]
+        })
+        .arg("--no-multicast-scouting")
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
@@ -480,8 +595,8 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
     // Let the daemon drain, then read every stream's status.
     tokio::time::sleep(Duration::from_secs(2)).await;
     let wall = started.elapsed().as_secs_f64();
-    let daemon_cpu = (cpu_seconds(daemon.id()) - cpu0) / wall;
-    let rss_mb = peak_rss_mb(daemon.id());
+    let daemon_cpu = (cpu_all(&daemons) - cpu0) / wall;
+    let rss_mb = daemons.iter().map(|d| peak_rss_mb(d.id())).sum();
     let (mut accepted, mut estimates, mut skipped, mut deferred) = (0, 0, 0, 0);
     let replies = session
         .get("kfml/*/status")
@@ -545,8 +660,14 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
             est.len()
         );
     }
-    let _ = daemon.kill();
-    let _ = daemon.wait();
+    for d in daemons.iter_mut() {
+        let _ = d.kill();
+        let _ = d.wait();
+    }
+    if let Some(mut r) = router {
+        let _ = r.kill();
+        let _ = r.wait();
+    }
     let fault_t = scenario_fault_time(scen);
     let sampled: std::collections::BTreeSet<&String> = meas.keys().map(|(s, _)| s).collect();
     let named = named.lock().unwrap();
@@ -574,10 +695,17 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool) -> R
     }
 }
 
-async fn capacity(ks: &[usize], seconds: f64, stagger: bool) {
+async fn capacity(ks: &[usize], seconds: f64, stagger: bool, setup: Setup) {
     let scen = scenario_file(seconds);
     println!(
-        "capacity: case a, {seconds} s per stream at 10 Hz{}; held = nothing lost or skipped and p99 ≤ 20 ms",
+        "capacity{}: case a, {seconds} s per stream at 10 Hz{}; held = nothing lost or skipped and p99 ≤ 20 ms",
+        match setup {
+            Setup::Single => String::new(),
+            Setup::Fleet(n) => format!(
+                " of a fleet of {n} daemon{} (clients of zenohd; daemon CPU and RSS summed)",
+                if n > 1 { "s" } else { "" }
+            ),
+        },
         if stagger { ", streams staggered over the period" } else { ", all streams in phase" }
     );
     println!(
@@ -596,7 +724,7 @@ async fn capacity(ks: &[usize], seconds: f64, stagger: bool) {
     );
     let mut best = None;
     for &k in ks {
-        let r = capacity_round(k, seconds, &scen, stagger).await;
+        let r = capacity_round(k, seconds, &scen, stagger, setup).await;
         println!(
             "{:>7} {:>9} {:>9} {:>9} {:>8} {:>8.2} {:>8.2} {:>8.2} {:>8.0}% {:>8.0}% {:>8.1}  {}",
             r.streams,
@@ -659,7 +787,15 @@ fn main() {
     let mut what = None;
     let mut i = 0;
     while i < args.len() {
-        if ["--seconds", "--streams", "--cpu-latency-us"].contains(&args[i].as_str()) {
+        if [
+            "--seconds",
+            "--streams",
+            "--cpu-latency-us",
+            "--daemons",
+            "--kills",
+        ]
+        .contains(&args[i].as_str())
+        {
             i += 2;
             continue;
         }
@@ -685,7 +821,32 @@ fn main() {
                     .expect("echo PORT");
                 echo(port).await
             }
-            Some("capacity") => capacity(&ks, seconds.unwrap_or(15.0), stagger).await,
+            Some("capacity") => {
+                capacity(&ks, seconds.unwrap_or(15.0), stagger, Setup::Single).await
+            }
+            Some("fleet") => {
+                let daemons: Vec<usize> = flag("--daemons")
+                    .map(|s| {
+                        s.split(',')
+                            .map(|n| n.parse().expect("--daemons N,N"))
+                            .collect()
+                    })
+                    .unwrap_or_else(|| vec![1, 2, 3]);
+                let ks: Vec<usize> = flag("--streams")
+                    .map(|s| {
+                        s.split(',')
+                            .map(|k| k.parse().expect("--streams K,K"))
+                            .collect()
+                    })
+                    .unwrap_or_else(|| vec![200, 300, 400, 500, 600]);
+                for n in daemons {
+                    capacity(&ks, seconds.unwrap_or(15.0), true, Setup::Fleet(n)).await;
+                }
+                let kills = flag("--kills").map_or(10, |s| s.parse().expect("--kills N"));
+                if kills > 0 {
+                    fleet_kills(kills).await;
+                }
+            }
             Some("dashboard") => {
                 let k = flag("--streams").map_or(1000, |s| s.parse().expect("--streams K"));
                 let outputs = match () {
@@ -698,10 +859,10 @@ fn main() {
             None => {
                 latency(seconds.unwrap_or(31.4), true).await;
                 latency(seconds.unwrap_or(31.4), false).await;
-                capacity(&ks, seconds.unwrap_or(15.0), stagger).await;
+                capacity(&ks, seconds.unwrap_or(15.0), stagger, Setup::Single).await;
             }
             Some(other) => {
-                panic!("unknown benchmark {other}: latency, floor, capacity or dashboard")
+                panic!("unknown benchmark {other}: latency, floor, capacity, fleet or dashboard")
             }
         }
     });
@@ -1017,4 +1178,165 @@ async fn dashboard(k: usize, seconds: f64, outputs: Option<&str>) {
     }
     drop(pubs);
     let _ = session.close().await;
+}
+
+/// The fields of an estimate the takeover measurement reads.
+#[derive(serde::Deserialize)]
+struct OwnedHead {
+    stream: String,
+    seq: u64,
+    owner: Option<String>,
+    fit: Option<FitHead>,
+}
+
+/// `kills` SIGKILLs in a fleet of 3 daemons carrying 300 streams (each killed daemon restarted
+/// at once, the next kill once the fleet is 3 again): per kill, the time from the kill to the
+/// first estimate of each of the dead daemon's streams by another daemon, whether that estimate
+/// was fitted, and over the run every stream's `seq` checked for gaps.
+async fn fleet_kills(kills: usize) {
+    const STREAMS: usize = 300;
+    let every = 6.0;
+    let seconds = 10.0 + every * kills as f64;
+    let scen = scenario_file(seconds);
+    let port = free_local_port().unwrap();
+    let mut router = spawn_router(port);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(Instant::now() < deadline, "zenohd not listening");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let mut daemons: Vec<Child> = (0..3)
+        .map(|_| spawn_fleet_daemon(port, STREAMS + 16))
+        .collect();
+    let session = open_client(port).await;
+    wait_fleet(&session, 3).await;
+    type Arrivals = Vec<(String, u64, Option<String>, bool, Instant)>;
+    let got: Arc<Mutex<Arrivals>> = Arc::default();
+    let sink = got.clone();
+    let _sub = session
+        .declare_subscriber("kfml/*/estimate")
+        .callback(move |s| {
+            if let Ok(e) = serde_json::from_slice::<OwnedHead>(&s.payload().to_bytes()) {
+                let fitted = e.fit.as_ref().is_some_and(|f| !f.skipped);
+                sink.lock()
+                    .unwrap()
+                    .push((e.stream, e.seq, e.owner, fitted, Instant::now()));
+            }
+        })
+        .await
+        .unwrap();
+    let sim = kfml_bin().with_file_name(format!("sim-publisher{}", std::env::consts::EXE_SUFFIX));
+    let mut publisher = Command::new(&sim)
+        .arg("--scenario")
+        .arg(&scen)
+        .args([
+            "--streams",
+            &STREAMS.to_string(),
+            "--speed",
+            "1",
+            "--stagger",
+        ])
+        .args(["--no-truth", "--cache", "200", "--wait", "20"])
+        .args(["-m", "client", "-e", &format!("tcp/127.0.0.1:{port}")])
+        .arg("--no-multicast-scouting")
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn sim-publisher");
+    while got.lock().unwrap().len() < STREAMS {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let t0 = Instant::now();
+    println!(
+        "fleet takeovers: 3 daemons (clients of zenohd, 2 s lease), {STREAMS} streams at 10 Hz, \
+         a SIGKILL every {every} s, {kills} kills"
+    );
+    // (the dead daemon's id, when it was killed)
+    let mut killed: Vec<(String, Instant)> = vec![];
+    for i in 0..kills {
+        tokio::time::sleep_until((t0 + Duration::from_secs_f64(3.0 + every * i as f64)).into())
+            .await;
+        let before = wait_fleet(&session, 3).await;
+        let victim = i % 3;
+        let _ = daemons[victim].kill();
+        let at = Instant::now();
+        let _ = daemons[victim].wait();
+        let after = wait_fleet(&session, 2).await;
+        let dead = before
+            .into_iter()
+            .find(|z| !after.contains(z))
+            .expect("one daemon gone");
+        killed.push((dead, at));
+        daemons[victim] = spawn_fleet_daemon(port, STREAMS + 16);
+    }
+    let _ = publisher.wait();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let all = got.lock().unwrap().clone();
+    let mut by_stream: HashMap<&str, Vec<&(String, u64, Option<String>, bool, Instant)>> =
+        HashMap::new();
+    for a in &all {
+        by_stream.entry(a.0.as_str()).or_default().push(a);
+    }
+    let samples = (seconds * 10.0).round() as u64 + 1;
+    let mut gaps = 0u64;
+    for list in by_stream.values() {
+        let seqs: std::collections::BTreeSet<u64> = list.iter().map(|a| a.1).collect();
+        gaps += samples - seqs.len() as u64;
+    }
+    let (mut delays, mut fitted, mut per_kill) = (vec![], 0usize, vec![]);
+    for (dead, at) in &killed {
+        let mut mine = vec![];
+        for list in by_stream.values() {
+            let owned = list
+                .iter()
+                .rev()
+                .find(|a| a.4 < *at)
+                .is_some_and(|a| a.2.as_deref() == Some(dead.as_str()));
+            if !owned {
+                continue;
+            }
+            if let Some(first) = list
+                .iter()
+                .find(|a| a.4 >= *at && a.2.as_deref() != Some(dead.as_str()))
+            {
+                mine.push(first.4.duration_since(*at).as_secs_f64());
+                fitted += first.3 as usize;
+            }
+        }
+        mine.sort_by(f64::total_cmp);
+        per_kill.push(format!(
+            "{} streams {:.2}/{:.2} s",
+            mine.len(),
+            quantile(&mine, 0.5),
+            mine.last().copied().unwrap_or(f64::NAN)
+        ));
+        delays.extend(mine);
+    }
+    delays.sort_by(f64::total_cmp);
+    println!(
+        "  per kill (streams taken over, median/max s): {}",
+        per_kill.join("; ")
+    );
+    println!(
+        "  takeover after SIGKILL over {} streams of {} kills: p50 {:.3} s, p90 {:.3} s, max {:.3} s; first estimate fitted in {} of {}",
+        delays.len(),
+        killed.len(),
+        quantile(&delays, 0.5),
+        quantile(&delays, 0.9),
+        delays.last().copied().unwrap_or(f64::NAN),
+        fitted,
+        delays.len()
+    );
+    println!(
+        "  measurements without an estimate: {gaps} of {} ({} streams with estimates)",
+        samples * STREAMS as u64,
+        by_stream.len()
+    );
+    for d in daemons.iter_mut() {
+        let _ = d.kill();
+        let _ = d.wait();
+    }
+    let _ = router.kill();
+    let _ = router.wait();
 }

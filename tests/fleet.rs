@@ -145,6 +145,153 @@ fn summary(name: &str, t: &[(f64, bool)]) -> (f64, f64) {
     (med, max)
 }
 
+/// Per stream: `seq` contiguous 0 … SAMPLES−1 with one `t` each, a duplicate only with another
+/// owner or epoch, one owner over the last 3 s of samples. Returns the number of duplicates.
+fn check_streams(by_stream: &HashMap<String, Vec<Arrival>>) -> usize {
+    let mut duplicates = 0;
+    let mut missing = vec![];
+    for (stream, list) in by_stream {
+        let mut by_seq: BTreeMap<u64, Vec<&Seen>> = BTreeMap::new();
+        for a in list {
+            by_seq.entry(a.e.seq).or_default().push(&a.e);
+        }
+        // seq contiguous 0 … SAMPLES−1, one measurement each.
+        let seqs: Vec<u64> = by_seq.keys().copied().collect();
+        if seqs != (0..SAMPLES as u64).collect::<Vec<_>>() {
+            missing.push(format!(
+                "{stream}: {} seqs, first {:?}, last {:?}, gaps {:?}",
+                seqs.len(),
+                seqs.first(),
+                seqs.last(),
+                seqs.windows(2)
+                    .filter(|w| w[1] != w[0] + 1)
+                    .take(3)
+                    .collect::<Vec<_>>()
+            ));
+            continue;
+        }
+        for (seq, es) in &by_seq {
+            let times: HashSet<u64> = es.iter().map(|e| e.t.to_bits()).collect();
+            assert_eq!(times.len(), 1, "{stream} seq {seq}: different t {es:?}");
+            if es.len() > 1 {
+                duplicates += es.len() - 1;
+                let epochs: HashSet<(Option<&str>, Option<u64>)> =
+                    es.iter().map(|e| (e.owner.as_deref(), e.epoch)).collect();
+                assert_eq!(
+                    epochs.len(),
+                    es.len(),
+                    "{stream} seq {seq}: a duplicate from the same owner and epoch {es:?}"
+                );
+            }
+        }
+        // Settled: one owner over the last 3 s of samples.
+        let late: HashSet<&str> = list
+            .iter()
+            .filter(|a| a.e.seq + 30 >= SAMPLES as u64)
+            .filter_map(|a| a.e.owner.as_deref())
+            .collect();
+        assert_eq!(late.len(), 1, "{stream}: owners at the end {late:?}");
+    }
+    assert!(
+        missing.is_empty(),
+        "{} streams not contiguous: {:?}",
+        missing.len(),
+        &missing[..missing.len().min(5)]
+    );
+    duplicates
+}
+
+/// A network namespace joined to the test's by a veth pair (10.213.N.1 here, 10.213.N.2
+/// inside), deleted on drop. Needs root (CI runs as root): without it the test is skipped, or
+/// fails under CI.
+struct Netns {
+    name: String,
+    host_if: String,
+    host_ip: String,
+}
+
+fn ip(args: &[&str]) -> bool {
+    Command::new("ip")
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+impl Netns {
+    fn create() -> Option<Netns> {
+        let n = std::process::id() % 200 + 20;
+        let name = format!("kfml-cut-{}", std::process::id());
+        let (host_if, ns_if) = (format!("kfc{n}a"), format!("kfc{n}b"));
+        let (host_ip, ns_ip) = (format!("10.213.{n}.1"), format!("10.213.{n}.2"));
+        ip(&["link", "del", &host_if]);
+        ip(&["netns", "del", &name]);
+        if !ip(&["netns", "add", &name]) {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "ip netns add failed: the network-cut test needs root"
+            );
+            eprintln!("SKIPPED: ip netns add failed (the network-cut test needs root)");
+            return None;
+        }
+        let ns = Netns {
+            name,
+            host_if,
+            host_ip,
+        };
+        let steps: [&[&str]; 6] = [
+            &[
+                "link",
+                "add",
+                &ns.host_if,
+                "type",
+                "veth",
+                "peer",
+                "name",
+                &ns_if,
+            ],
+            &["link", "set", &ns_if, "netns", &ns.name],
+            &[
+                "addr",
+                "add",
+                &format!("{}/24", ns.host_ip),
+                "dev",
+                &ns.host_if,
+            ],
+            &["link", "set", &ns.host_if, "up"],
+            &[
+                "-n",
+                &ns.name,
+                "addr",
+                "add",
+                &format!("{ns_ip}/24"),
+                "dev",
+                &ns_if,
+            ],
+            &["-n", &ns.name, "link", "set", &ns_if, "up"],
+        ];
+        for step in steps {
+            assert!(ip(step), "ip {}", step.join(" "));
+        }
+        assert!(ip(&["-n", &ns.name, "link", "set", "lo", "up"]));
+        Some(ns)
+    }
+
+    /// Takes the link down or up (the test's end of the veth pair).
+    fn link(&self, up: bool) {
+        let state = if up { "up" } else { "down" };
+        assert!(ip(&["link", "set", &self.host_if, state]), "link {state}");
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        ip(&["link", "del", &self.host_if]);
+        ip(&["netns", "del", &self.name]);
+    }
+}
+
 /// Writes the daemons' logs under the target directory when dropped (a failure's post-mortem).
 struct LogDump(Mutex<Vec<Arc<Mutex<String>>>>);
 
@@ -159,8 +306,12 @@ impl Drop for LogDump {
     }
 }
 
+/// One test at a time: each loads the two cores with four Zenoh processes and 300 streams.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm() {
+    let _one = ONE_AT_A_TIME.lock().await;
     let Some(bin) = zenohd() else {
         return;
     };
@@ -309,56 +460,7 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
         by_stream.entry(a.e.stream.clone()).or_default().push(a);
     }
     assert_eq!(by_stream.len(), STREAMS, "streams with estimates");
-    let mut duplicates = 0;
-    let mut missing = vec![];
-    for (stream, list) in &by_stream {
-        let mut by_seq: BTreeMap<u64, Vec<&Seen>> = BTreeMap::new();
-        for a in list {
-            by_seq.entry(a.e.seq).or_default().push(&a.e);
-        }
-        // seq contiguous 0 … SAMPLES−1, one measurement each.
-        let seqs: Vec<u64> = by_seq.keys().copied().collect();
-        if seqs != (0..SAMPLES as u64).collect::<Vec<_>>() {
-            missing.push(format!(
-                "{stream}: {} seqs, first {:?}, last {:?}, gaps {:?}",
-                seqs.len(),
-                seqs.first(),
-                seqs.last(),
-                seqs.windows(2)
-                    .filter(|w| w[1] != w[0] + 1)
-                    .take(3)
-                    .collect::<Vec<_>>()
-            ));
-            continue;
-        }
-        for (seq, es) in &by_seq {
-            let times: HashSet<u64> = es.iter().map(|e| e.t.to_bits()).collect();
-            assert_eq!(times.len(), 1, "{stream} seq {seq}: different t {es:?}");
-            if es.len() > 1 {
-                duplicates += es.len() - 1;
-                let epochs: HashSet<(Option<&str>, Option<u64>)> =
-                    es.iter().map(|e| (e.owner.as_deref(), e.epoch)).collect();
-                assert_eq!(
-                    epochs.len(),
-                    es.len(),
-                    "{stream} seq {seq}: a duplicate from the same owner and epoch {es:?}"
-                );
-            }
-        }
-        // Settled: one owner over the last 3 s of samples.
-        let late: HashSet<&str> = list
-            .iter()
-            .filter(|a| a.e.seq + 30 >= SAMPLES as u64)
-            .filter_map(|a| a.e.owner.as_deref())
-            .collect();
-        assert_eq!(late.len(), 1, "{stream}: owners at the end {late:?}");
-    }
-    assert!(
-        missing.is_empty(),
-        "{} streams not contiguous: {:?}",
-        missing.len(),
-        &missing[..missing.len().min(5)]
-    );
+    let duplicates = check_streams(&by_stream);
     eprintln!("duplicates (marked by epoch): {duplicates}");
 
     let kill = takeovers(&by_stream, &killed, kill_at);
@@ -397,4 +499,181 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
         .sum();
     eprintln!("samples fetched from the publishers' caches by the live daemons: {recovered}");
     drop(daemons);
+}
+
+/// A network cut: one of three daemons runs in its own network namespace, reaching the router
+/// over a veth pair, and the link is taken down 6 s in and up again 8 s later. The router
+/// drops the daemon when its 2 s lease runs out and the two others take its streams over from
+/// the publisher's cache; the cut daemon, which learns of the cut by its own 2 s lease on the
+/// router (`config/fleet-zenohd.json5`), gives its streams up meanwhile and takes its share back
+/// from the others' checkpoints once the link is back. Every measurement has an estimate,
+/// `seq` stays contiguous, and once the set settles each stream has one owner.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_daemon_cut_off_and_back_leaves_no_gap() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let Some(bin) = zenohd() else {
+        return;
+    };
+    let Some(ns) = Netns::create() else {
+        return;
+    };
+    sim_publisher_bin();
+    let port = free_port();
+    let router_cfg = repo("config/fleet-zenohd.json5").display().to_string();
+    let _router = Router::start_with(
+        &bin,
+        &[
+            "-c",
+            &router_cfg,
+            "-l",
+            &format!("tcp/127.0.0.1:{port}"),
+            "-l",
+            &format!("tcp/{}:{port}", ns.host_ip),
+        ],
+    );
+    wait_listening(port).await;
+    let zcfg = repo("config/fleet-zenoh.json5").display().to_string();
+    let far = format!("tcp/{}:{port}", ns.host_ip);
+    let mut daemons = vec![
+        daemon(port),
+        daemon(port),
+        DaemonProc::spawn_in(
+            &["ip", "netns", "exec", &ns.name],
+            port,
+            &[
+                "--fleet",
+                "--zenoh-config",
+                &zcfg,
+                "-e",
+                &far,
+                "--no-smooth",
+            ],
+        ),
+    ];
+    let _dump = LogDump(Mutex::new(
+        daemons.iter().map(|d| d.stderr.clone()).collect(),
+    ));
+    let watcher = open_mode("client", Some(port), None).await;
+    wait_members(&watcher, 3).await;
+
+    let got: Arc<Mutex<Vec<Arrival>>> = Arc::default();
+    let sink = got.clone();
+    let _sub = watcher
+        .declare_subscriber("kfml/*/estimate")
+        .callback(move |s| {
+            let e: Seen = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
+            sink.lock().unwrap().push(Arrival {
+                e,
+                at: Instant::now(),
+            });
+        })
+        .await
+        .unwrap();
+    let sim = Command::new(sim_publisher_bin())
+        .arg("--scenario")
+        .arg(repo("config/scenarios/case-a.json"))
+        .args([
+            "--streams",
+            &STREAMS.to_string(),
+            "--speed",
+            "1",
+            "--stagger",
+        ])
+        .args(["--no-truth", "--wait", "20"])
+        .args(["-m", "client", "-e", &format!("tcp/127.0.0.1:{port}")])
+        .arg("--no-multicast-scouting")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn sim-publisher");
+    let start = Instant::now();
+    while got.lock().unwrap().len() < STREAMS {
+        assert!(start.elapsed() < Duration::from_secs(30), "no estimates");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let t0 = Instant::now();
+    let at = |s: f64| t0 + Duration::from_secs_f64(s);
+
+    tokio::time::sleep_until(at(6.0).into()).await;
+    let before = live_zids(&watcher).await;
+    ns.link(false);
+    let cut_at = Instant::now();
+    wait_members(&watcher, 2).await;
+    let cut = gone(&before, &live_zids(&watcher).await);
+
+    tokio::time::sleep_until(at(14.0).into()).await;
+    ns.link(true);
+    let back_at = Instant::now();
+    wait_members(&watcher, 3).await;
+    eprintln!(
+        "the cut daemon was back in the fleet {:.2} s after the link",
+        back_at.elapsed().as_secs_f64()
+    );
+
+    let out = tokio::task::spawn_blocking(move || sim.wait_with_output())
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "sim-publisher: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut last = (got.lock().unwrap().len(), Instant::now());
+    while last.1.elapsed() < Duration::from_secs(2) && t0.elapsed() < Duration::from_secs(90) {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let n = got.lock().unwrap().len();
+        if n != last.0 {
+            last = (n, Instant::now());
+        }
+    }
+    let settled = statuses(&watcher).await;
+    let all = got.lock().unwrap().clone();
+    let mut by_stream: HashMap<String, Vec<Arrival>> = HashMap::new();
+    for a in all {
+        by_stream.entry(a.e.stream.clone()).or_default().push(a);
+    }
+    assert_eq!(by_stream.len(), STREAMS, "streams with estimates");
+    let duplicates = check_streams(&by_stream);
+    eprintln!("duplicates (marked by epoch): {duplicates}");
+
+    let taken = takeovers(&by_stream, &cut, cut_at);
+    assert!(!taken.is_empty(), "nobody took the cut daemon's streams");
+    let (_, cut_max) = summary("network cut", &taken);
+    // The back-taken streams: first estimate by the cut daemon after the link came back.
+    let mut back: Vec<f64> = by_stream
+        .values()
+        .filter_map(|l| {
+            l.iter()
+                .find(|a| a.at >= back_at && a.e.owner.as_deref() == Some(&cut))
+                .map(|a| a.at.duration_since(back_at).as_secs_f64())
+        })
+        .collect();
+    back.sort_by(f64::total_cmp);
+    assert!(!back.is_empty(), "the cut daemon took nothing back");
+    eprintln!(
+        "after the link came back: the cut daemon estimated {} streams again, the first {:.2} s, the last {:.2} s after it",
+        back.len(),
+        back[0],
+        back[back.len() - 1]
+    );
+    // 2 s of lease, the 0.3 s grace and the takeover itself; a loaded host's margin.
+    assert!(cut_max < 5.0, "takeover after the cut took {cut_max:.2} s");
+    let owned: usize = settled
+        .iter()
+        .map(|s| s.fleet.as_ref().map_or(0, |f| f.owned_streams))
+        .sum();
+    assert_eq!(owned, STREAMS, "streams owned once the set settled");
+    let me = settled
+        .iter()
+        .find(|s| s.zid == cut)
+        .and_then(|s| s.fleet.clone())
+        .expect("the cut daemon answers");
+    eprintln!(
+        "the cut daemon: {} cuts seen, {} streams superseded, {} owned at the end",
+        me.cuts, me.superseded, me.owned_streams
+    );
+    assert!(me.cuts >= 1, "the cut daemon did not see its cut");
+    assert!(me.owned_streams > 0);
+    drop(daemons.drain(..));
 }

@@ -30,6 +30,9 @@ use super::{wakeup, Report};
 use kfml_core::wire::Checkpoint;
 use zenoh_ext::{AdvancedSubscriberBuilderExt, RecoveryConfig};
 
+/// How often fleet mode checks that the session still has a link.
+const LINK_POLL: Duration = Duration::from_millis(100);
+
 /// Takeover fetches (checkpoint and cache gets of one stream) run at once.
 const FETCHES_AT_ONCE: usize = 8;
 
@@ -68,6 +71,8 @@ pub(super) struct FleetParts {
     store: Arc<CheckpointStore>,
     /// The sample subscribers: AdvancedSubscribers with recovery of missed samples.
     subscribers: Vec<zenoh_ext::AdvancedSubscriber<()>>,
+    /// The watch on the session's links (a cut, and the link back).
+    link_watch: tokio::task::JoinHandle<()>,
 }
 
 /// A queryable with the default FIFO handler.
@@ -254,7 +259,8 @@ impl Daemon {
             fleet,
             digest,
         } = self;
-        let (fleet_token, fleet_subscribers, fleet_rest, checkpoint_task) = match fleet {
+        let (fleet_token, fleet_subscribers, fleet_rest, checkpoint_task, link_watch) = match fleet
+        {
             Some(f) => {
                 let task = tokio::spawn(serve_checkpoints(
                     f.checkpoint_queryable,
@@ -266,9 +272,10 @@ impl Daemon {
                     f.subscribers,
                     Some((f.members, f.checkpoints)),
                     Some(task),
+                    Some(f.link_watch),
                 )
             }
-            None => (None, vec![], None, None),
+            None => (None, vec![], None, None, None),
         };
         let baseline_task = tokio::spawn(serve_baselines(
             baseline_queryables.0,
@@ -295,6 +302,10 @@ impl Daemon {
         ));
         let timer_task = tokio::spawn(keep_time(receiver.clone(), config.idle_timeout));
         shutdown.await;
+        if let Some(w) = link_watch {
+            // At shutdown the streams are handed over, not given up as by a cut.
+            w.abort();
+        }
 
         info!("shutting down: no more samples; finishing the fits in flight");
         for sub in subscribers {
@@ -400,6 +411,8 @@ async fn start_fleet(
         checkpoint_every: fc.checkpoint_every,
         fetches: Arc::new(tokio::sync::Semaphore::new(FETCHES_AT_ONCE)),
         receiver: Arc::downgrade(receiver),
+        cut: false,
+        reconnected: None,
     });
     let token = session
         .liveliness()
@@ -455,10 +468,14 @@ async fn start_fleet(
     }
     let checkpoints = {
         let store = store.clone();
+        let rx = Arc::downgrade(receiver);
         session
             .declare_subscriber(keys.all("checkpoint"))
             .callback(move |sample| {
                 if let Ok(c) = serde_json::from_slice::<Checkpoint>(&sample.payload().to_bytes()) {
+                    if let Some(rx) = rx.upgrade() {
+                        lock(&rx).checkpoint_seen(&c, Instant::now());
+                    }
                     store.insert(c);
                 }
             })
@@ -489,7 +506,31 @@ async fn start_fleet(
         .as_ref()
         .map_or(1, |f| f.membership.members.len());
     info!(zid = %me, members = n, "fleet mode: token {}", keys.daemon_token(&me));
+    // A daemon that loses every link is cut off, not alone: the others take its streams, and
+    // it takes its share back, from their checkpoints, when the link is back.
+    let link_watch = {
+        let (session, rx) = (session.clone(), Arc::downgrade(receiver));
+        tokio::spawn(async move {
+            let mut was = true;
+            loop {
+                tokio::time::sleep(LINK_POLL).await;
+                let now = fleet::connected(&session).await;
+                if now == was {
+                    continue;
+                }
+                was = now;
+                let Some(rx) = rx.upgrade() else { return };
+                let mut r = lock(&rx);
+                if now {
+                    r.reconnected(Instant::now());
+                } else {
+                    r.disconnected(Instant::now());
+                }
+            }
+        })
+    };
     Ok(FleetParts {
+        link_watch,
         token,
         members,
         checkpoints,

@@ -155,7 +155,15 @@ pub struct Recovered {
     pub queued: Duration,
 }
 
-/// Fetches what a takeover of `stream` needs: its checkpoint (from `store`, else a get on
+/// Whether the session has a link to any router or peer: a daemon without one is cut off
+/// from the fleet (the others will take its streams), not left alone in it.
+pub async fn connected(session: &zenoh::Session) -> bool {
+    let info = session.info();
+    info.routers_zid().await.next().is_some() || info.peers_zid().await.next().is_some()
+}
+
+/// Fetches what a takeover of `stream` needs: its checkpoint (from `store`, else — or also,
+/// when `fresh`: the store may have missed some while this daemon was cut off — a get on
 /// `<prefix>/<stream>/checkpoint`, answered by the other daemons and any storage) and the
 /// samples in its publishers' AdvancedPublisher caches (all of them: a takeover that comes late
 /// needs more than a span). Each get waits at most `timeout`.
@@ -165,10 +173,11 @@ pub async fn recover(
     stream: &str,
     store: &CheckpointStore,
     timeout: Duration,
+    fresh: bool,
 ) -> Recovered {
     let keys = Keys::new(prefix);
     let mut checkpoint = store.get(stream);
-    if checkpoint.is_none() {
+    if checkpoint.is_none() || fresh {
         for s in get(session, &keys.checkpoint(stream), timeout, false)
             .await
             .0

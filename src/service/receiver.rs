@@ -18,7 +18,7 @@ use crate::config::{validate_chunk, OnTimeReset, ServeConfig};
 use kfml_core::baseline::BaselineChoice;
 use kfml_core::estimator::Estimator;
 use kfml_core::wire::BaselineStatus;
-use kfml_core::wire::{InputSample, MeasurementSample};
+use kfml_core::wire::{Checkpoint, InputSample, MeasurementSample};
 
 use super::baselines::BaselineStore;
 use super::fleet::{recover, CheckpointStore, Membership, Recovered, Ring};
@@ -81,6 +81,8 @@ pub(super) struct RecvStream {
     /// While a takeover fetches the stream's checkpoint and cached samples: the live samples
     /// that arrived meanwhile, fed after the cached ones.
     pub(super) recovering: Option<Vec<Parsed>>,
+    /// The stream's ownership epoch here (fleet mode; set by its takeover).
+    pub(super) epoch: u64,
 }
 
 /// The receiver's part of fleet mode ([`super::fleet`]).
@@ -98,7 +100,17 @@ pub(super) struct FleetState {
     pub(super) fetches: Arc<tokio::sync::Semaphore>,
     /// The receiver itself, for the takeover task to hand its result back.
     pub(super) receiver: std::sync::Weak<std::sync::Mutex<Receiver>>,
+    /// The session has no link to any router or peer: this daemon is cut off, its streams
+    /// given up, and nothing is taken over until the link is back.
+    pub(super) cut: bool,
+    /// When the link came back after a cut: takeovers for a while after it ask the fleet for
+    /// the checkpoints this daemon's replica missed meanwhile.
+    pub(super) reconnected: Option<Instant>,
 }
+
+/// How long after a reconnection a takeover asks for the latest checkpoint instead of trusting
+/// the replica.
+const FRESH_AFTER_CUT: Duration = Duration::from_secs(30);
 
 /// The receive path: everything here is quick; fits run elsewhere.
 pub(super) struct Receiver {
@@ -280,6 +292,19 @@ impl Receiver {
         );
         let permits = f.fetches.clone();
         f.runtime.spawn(async move {
+            // Nothing is taken over while this daemon is cut off: it waits for the link, then
+            // asks again whether the stream is still its own.
+            let mut waited = false;
+            while !super::fleet::connected(&session).await {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                waited = true;
+            }
+            if waited {
+                let Some(rx) = receiver.upgrade() else { return };
+                if !lock(&rx).still_ours(&id) {
+                    return;
+                }
+            }
             // A few fetches at a time: a burst of takeovers (a daemon gone, 1/k of the fleet)
             // would otherwise time out on the router's reply throughput.
             let started = Instant::now();
@@ -315,7 +340,14 @@ impl Receiver {
             }
             let _permit = permits.acquire().await;
             let queued = started.elapsed();
-            let mut rec = recover(&session, &prefix, &id, &store, timeout).await;
+            let fresh = receiver.upgrade().is_some_and(|rx| {
+                lock(&rx)
+                    .fleet
+                    .as_ref()
+                    .and_then(|f| f.reconnected)
+                    .is_some_and(|t| t.elapsed() < FRESH_AFTER_CUT)
+            });
+            let mut rec = recover(&session, &prefix, &id, &store, timeout, fresh).await;
             // A stream with a checkpoint has cached samples: none means the get found no route
             // (this daemon's link is down for the moment); retry until the timeout.
             while rec.checkpoint.is_some()
@@ -323,7 +355,7 @@ impl Receiver {
                 && started.elapsed() < timeout
             {
                 tokio::time::sleep(Duration::from_millis(100)).await;
-                rec = recover(&session, &prefix, &id, &store, timeout).await;
+                rec = recover(&session, &prefix, &id, &store, timeout, fresh).await;
                 rec.complete &= started.elapsed() < timeout;
             }
             if rec.checkpoint.is_some() && rec.measurements.is_empty() {
@@ -351,7 +383,11 @@ impl Receiver {
     /// Whether stream `id` is still this daemon's (after a takeover's grace); if not, the
     /// state made for it is dropped (nothing was published for it).
     pub(super) fn still_ours(&mut self, id: &str) -> bool {
-        if self.fleet.as_ref().is_some_and(|f| f.membership.owns(id)) {
+        if self
+            .fleet
+            .as_ref()
+            .is_some_and(|f| !f.cut && f.membership.owns(id))
+        {
             return true;
         }
         if self.streams.get(id).is_some_and(|s| s.recovering.is_some()) {
@@ -396,7 +432,8 @@ impl Receiver {
             None => (None, 0, f64::NEG_INFINITY),
         };
         {
-            let s = &self.streams[id];
+            let s = self.streams.get_mut(id).expect("recovering");
+            s.epoch = epoch;
             lock(&s.shared.work).jobs.push_back(Job::Resume {
                 next_seq,
                 epoch,
@@ -461,45 +498,18 @@ impl Receiver {
             .filter(|id| !f.membership.owns(id))
             .cloned()
             .collect();
-        let (members, changes) = (f.membership.members.clone(), f.membership.changes);
+        let (members, changes, cut) = (f.membership.members.clone(), f.membership.changes, f.cut);
         for id in &lost {
-            self.release(id, now, true);
-            let Some(s) = self.streams.remove(id) else {
-                continue;
-            };
-            self.registry
-                .streams
-                .write()
-                .unwrap_or_else(|p| p.into_inner())
-                .remove(id);
-            self.baselines.evict(id);
-            let start = {
-                let mut w = lock(&s.shared.work);
-                w.jobs.push_back(Job::HandOver(self.registry.clone()));
-                !std::mem::replace(&mut w.busy, true)
-            };
-            if start {
-                self.pool.submit(s.shared.clone());
-            }
+            self.give_up(id, now, true);
         }
         self.registry
             .fleet
             .handed_over
             .fetch_add(lost.len() as u64, Ordering::Relaxed);
-        // The streams gained: taken over now rather than at their next sample.
-        let gained: Vec<String> = self
-            .others
-            .keys()
-            .filter(|id| self.fleet.as_ref().is_some_and(|f| f.membership.owns(id)))
-            .cloned()
-            .collect();
-        for id in &gained {
-            if !self.streams.contains_key(id) && self.create(id, now) {
-                self.start_recovery(id);
-            }
-        }
-        for id in &lost {
-            self.others.entry(id.clone()).or_default();
+        // The streams gained: taken over now rather than at their next sample (after a cut,
+        // once the link is back).
+        if !cut {
+            self.take_gained(now);
         }
         let n = members.len();
         *lock(&self.registry.fleet.members) = members;
@@ -513,6 +523,126 @@ impl Receiver {
             streams = self.streams.len(),
             "the fleet changed"
         );
+    }
+
+    /// Stream `id` is no longer this daemon's: its queued work finishes, then (with
+    /// `checkpoint`, a hand-over) its last checkpoint is put; its state is dropped and its
+    /// samples are kept as another daemon's.
+    fn give_up(&mut self, id: &str, now: Instant, checkpoint: bool) {
+        self.release(id, now, true);
+        let Some(s) = self.streams.remove(id) else {
+            return;
+        };
+        self.registry
+            .streams
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(id);
+        self.baselines.evict(id);
+        let start = {
+            let mut w = lock(&s.shared.work);
+            w.jobs.push_back(Job::HandOver {
+                registry: self.registry.clone(),
+                checkpoint,
+            });
+            !std::mem::replace(&mut w.busy, true)
+        };
+        if start {
+            self.pool.submit(s.shared.clone());
+        }
+        self.others.entry(id.to_string()).or_default();
+    }
+
+    /// Takes over every stream of `others` this daemon now owns.
+    fn take_gained(&mut self, now: Instant) {
+        let gained: Vec<String> = self
+            .others
+            .keys()
+            .filter(|id| self.fleet.as_ref().is_some_and(|f| f.membership.owns(id)))
+            .cloned()
+            .collect();
+        for id in &gained {
+            if !self.streams.contains_key(id) && self.create(id, now) {
+                self.start_recovery(id);
+            }
+        }
+    }
+
+    /// A checkpoint arrived. One by another daemon, with a higher epoch, of a stream this
+    /// daemon estimates means that the fleet took the stream over while this daemon was out
+    /// of its sight (a cut link it did not see): it gives the stream up and takes it over
+    /// again from that checkpoint, rather than go on with a `seq` the other has used.
+    pub(super) fn checkpoint_seen(&mut self, c: &Checkpoint, now: Instant) {
+        let Some(f) = &self.fleet else {
+            return;
+        };
+        if c.owner == self.registry.zid || f.cut {
+            return;
+        }
+        let stale = self
+            .streams
+            .get(&c.stream)
+            .is_some_and(|s| s.recovering.is_none() && c.epoch > s.epoch);
+        if !stale {
+            return;
+        }
+        warn!(
+            stream = c.stream,
+            owner = c.owner,
+            epoch = c.epoch,
+            "another daemon estimated this stream meanwhile: taking it over again"
+        );
+        self.give_up(&c.stream, now, false);
+        self.registry
+            .fleet
+            .superseded
+            .fetch_add(1, Ordering::Relaxed);
+        if self
+            .fleet
+            .as_ref()
+            .is_some_and(|f| f.membership.owns(&c.stream))
+        {
+            self.others.remove(&c.stream);
+            if self.create(&c.stream, now) {
+                self.start_recovery(&c.stream);
+            }
+        }
+    }
+
+    /// The session lost its last link: this daemon is cut off. Its streams are given up
+    /// without a checkpoint (the fleet takes them over from the last one it has, and the
+    /// samples since from the publishers' caches), and nothing is taken over until the link is
+    /// back ([`Receiver::reconnected`]).
+    pub(super) fn disconnected(&mut self, now: Instant) {
+        let Some(f) = self.fleet.as_mut() else {
+            return;
+        };
+        f.cut = true;
+        let ids: Vec<String> = self.streams.keys().cloned().collect();
+        for id in &ids {
+            self.give_up(id, now, false);
+        }
+        self.registry.fleet.cuts.fetch_add(1, Ordering::Relaxed);
+        warn!(
+            streams = ids.len(),
+            "cut off: no link to any router or peer; the streams are given up until it is back"
+        );
+    }
+
+    /// The link is back after a cut: the streams this daemon owns in the live set are taken
+    /// over as from a departed owner, from the latest checkpoint the fleet has (the others
+    /// may have estimated them meanwhile).
+    pub(super) fn reconnected(&mut self, now: Instant) {
+        let Some(f) = self.fleet.as_mut() else {
+            return;
+        };
+        f.cut = false;
+        f.reconnected = Some(now);
+        info!(
+            members = f.membership.members.len(),
+            "the link is back: taking the streams this daemon owns over again"
+        );
+        self.take_gained(now);
     }
 
     /// Checks the payload's size and parses it.
@@ -708,6 +838,7 @@ impl Receiver {
                 log: RateLimit::default(),
                 last_active: now,
                 recovering: None,
+                epoch: 0,
             },
         );
         debug!(stream = id, "new stream");

@@ -44,6 +44,10 @@ pub(super) struct FleetCounters {
     pub(super) handed_over: AtomicU64,
     /// Takeovers whose cache gets timed out.
     pub(super) recover_timeouts: AtomicU64,
+    /// Times the daemon was cut off (its session lost every link).
+    pub(super) cuts: AtomicU64,
+    /// Streams found estimated by another daemon meanwhile (a higher epoch), taken over again.
+    pub(super) superseded: AtomicU64,
 }
 
 impl FleetCounters {
@@ -58,6 +62,8 @@ impl FleetCounters {
             recovered_samples: self.recovered_samples.load(Ordering::Relaxed),
             handed_over: self.handed_over.load(Ordering::Relaxed),
             recover_timeouts: self.recover_timeouts.load(Ordering::Relaxed),
+            cuts: self.cuts.load(Ordering::Relaxed),
+            superseded: self.superseded.load(Ordering::Relaxed),
         })
     }
 }

@@ -164,6 +164,14 @@ pub struct FleetStatus {
     /// Takeovers whose cache gets timed out (samples may be missing).
     #[serde(default)]
     pub recover_timeouts: u64,
+    /// Times this daemon was cut off from the fleet (no link to any router or peer: it gave
+    /// its streams up and took its share back once the link was back).
+    #[serde(default)]
+    pub cuts: u64,
+    /// Streams this daemon found estimated by another meanwhile (a checkpoint of a higher
+    /// epoch) and took over again.
+    #[serde(default)]
+    pub superseded: u64,
 }
 
 /// The answer to `<prefix>/status`: the daemon as a whole.
@@ -259,7 +267,12 @@ pub(crate) enum Job {
     },
     /// The stream was given away: put the final checkpoint, then add its counts to the
     /// daemon's totals.
-    HandOver(Arc<super::registry::Registry>),
+    HandOver {
+        /// Where the stream's counts go.
+        registry: Arc<super::registry::Registry>,
+        /// Put the final checkpoint (a hand-over; not when the daemon is cut off).
+        checkpoint: bool,
+    },
 }
 
 /// The queue between the receiver and the workers.
@@ -453,8 +466,13 @@ impl StreamShared {
                     engine.resume = Some((next_seq, silent_until));
                     continue;
                 }
-                Job::HandOver(registry) => {
-                    self.put_checkpoint(engine, true);
+                Job::HandOver {
+                    registry,
+                    checkpoint,
+                } => {
+                    if checkpoint {
+                        self.put_checkpoint(engine, true);
+                    }
                     lock(&registry.retired).add(&self.counts());
                     continue;
                 }

@@ -359,7 +359,20 @@ impl DaemonProc {
     /// Starts `kfml serve -c config/kfml.json --no-multicast-scouting` plus `args` (which give
     /// the endpoints); `port` is recorded as the daemon's port.
     pub fn spawn_with(port: u16, args: &[&str]) -> DaemonProc {
-        let mut child = Command::new(kfml_bin())
+        DaemonProc::spawn_in(&[], port, args)
+    }
+
+    /// As [`DaemonProc::spawn_with`], the command run by `wrapper` (e.g. `ip netns exec NS`).
+    pub fn spawn_in(wrapper: &[&str], port: u16, args: &[&str]) -> DaemonProc {
+        let mut cmd = match wrapper.split_first() {
+            Some((first, rest)) => {
+                let mut c = Command::new(first);
+                c.args(rest).arg(kfml_bin());
+                c
+            }
+            None => Command::new(kfml_bin()),
+        };
+        let mut child = cmd
             .arg("serve")
             .arg("-c")
             .arg(repo("config/kfml.json"))
@@ -456,7 +469,7 @@ impl InProcessDaemon {
     }
 }
 
-/// The zenohd binary: `KFML_ZENOHD`, else `~/.cache/kfml/zenohd/bin/zenohd` (where `.ci/run`
+/// The zenohd binary: `KFML_ZENOHD`, else `~/.cache/kfml/zenohd-linger1/bin/zenohd` (where `.ci/run`
 /// installs it, outside the clone). Missing: a failure under CI (`CI` or `KFML_ZENOHD` set),
 /// else a skip.
 pub fn zenohd() -> Option<PathBuf> {
@@ -465,14 +478,14 @@ pub fn zenohd() -> Option<PathBuf> {
         let home = std::env::var_os("HOME")
             .map(PathBuf::from)
             .unwrap_or_default();
-        home.join(".cache/kfml/zenohd/bin/zenohd")
+        home.join(".cache/kfml/zenohd-linger1/bin/zenohd")
     });
     if path.exists() {
         return Some(path);
     }
     if explicit.is_some() || std::env::var_os("CI").is_some() {
         panic!(
-            "zenohd not found at {} (.ci/run installs it: cargo install zenohd --version 1.10.2)",
+            "zenohd not found at {} (.ci/run installs it: TCP_LINGER_TIMEOUT=1 cargo install zenohd --version 1.10.2)",
             path.display()
         );
     }
@@ -489,8 +502,13 @@ pub struct Router(pub std::process::Child);
 impl Router {
     /// Starts zenohd listening on 127.0.0.1:`port`, no multicast scouting.
     pub fn start(bin: &PathBuf, port: u16) -> Router {
+        Router::start_with(bin, &["-l", &format!("tcp/127.0.0.1:{port}")])
+    }
+
+    /// Starts zenohd with `args`, no multicast scouting.
+    pub fn start_with(bin: &PathBuf, args: &[&str]) -> Router {
         let child = std::process::Command::new(bin)
-            .args(["-l", &format!("tcp/127.0.0.1:{port}")])
+            .args(args)
             .arg("--no-multicast-scouting")
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
