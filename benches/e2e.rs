@@ -1210,8 +1210,9 @@ async fn fleet_kills(kills: usize) {
         .collect();
     let session = open_client(port).await;
     wait_fleet(&session, 3).await;
-    type Arrivals = Vec<(String, u64, Option<String>, bool, Instant)>;
-    let got: Arc<Mutex<Arrivals>> = Arc::default();
+    // stream, seq, owner, fitted, arrival
+    type Arrival = (String, u64, Option<String>, bool, Instant);
+    let got: Arc<Mutex<Vec<Arrival>>> = Arc::default();
     let sink = got.clone();
     let _sub = session
         .declare_subscriber("kfml/*/estimate")
@@ -1273,8 +1274,7 @@ async fn fleet_kills(kills: usize) {
     let _ = publisher.wait();
     tokio::time::sleep(Duration::from_secs(3)).await;
     let all = got.lock().unwrap().clone();
-    let mut by_stream: HashMap<&str, Vec<&(String, u64, Option<String>, bool, Instant)>> =
-        HashMap::new();
+    let mut by_stream: HashMap<&str, Vec<&Arrival>> = HashMap::new();
     for a in &all {
         by_stream.entry(a.0.as_str()).or_default().push(a);
     }
