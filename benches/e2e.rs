@@ -42,6 +42,14 @@
 //! latency from an estimate's `put` to its arrival in each push channel. `--client`: the
 //! dashboard in Zenoh client mode, connecting to this process.
 //!
+//! `fleet [--daemons 1,2,3] [--streams 200,300,…] [--kills 10]`: the capacity run (staggered)
+//! against a fleet of N `kfml serve --fleet`, clients of a zenohd router (`KFML_ZENOHD`, else
+//! where `.ci/run` installs it) with `config/fleet-zenohd.json5`, the publisher a client with
+//! its AdvancedPublisher cache (200); every K of the list runs. Then 3 daemons and 300 streams
+//! with a SIGKILL every 6 s (the killed daemon restarted at once): the takeover time of every
+//! stream of every kill, from the kill to its first estimate by another daemon, and the
+//! measurements left without an estimate.
+//!
 //! `KFML_E2E_DAEMON_ARGS` adds flags to every daemon started (to compare settings, e.g.
 //! `KFML_E2E_DAEMON_ARGS="--search-defer-ms 20"`).
 
@@ -504,6 +512,10 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
             let ds: Vec<Child> = (0..n).map(|_| spawn_fleet_daemon(port, k + 16)).collect();
             let session = open_client(port).await;
             wait_fleet(&session, n).await;
+            // Robots that start after the fleet, as in a deployment: a daemon younger than
+            // this rebuilds every new stream from its publisher's cache, since it may be a
+            // restart (`STARTUP_FETCH`).
+            tokio::time::sleep(kfml::service::receiver::STARTUP_FETCH).await;
             (ds, Some(router), session)
         }
     };
@@ -557,6 +569,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
     );
     let cpu_all = |ds: &[Child]| ds.iter().map(|d| cpu_seconds(d.id())).sum::<f64>();
     let cpu0 = cpu_all(&daemons);
+    let router_cpu0 = router.as_ref().map_or(0.0, |r| cpu_seconds(r.id()));
     let started = Instant::now();
     let fleet = matches!(setup, Setup::Fleet(_));
     // Plain publishers, as before the fleet's caches (`KFML_E2E_SIM_CACHE=200` measures the
@@ -596,6 +609,12 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
     tokio::time::sleep(Duration::from_secs(2)).await;
     let wall = started.elapsed().as_secs_f64();
     let daemon_cpu = (cpu_all(&daemons) - cpu0) / wall;
+    if let Some(r) = &router {
+        println!(
+            "  K = {k}: zenohd CPU {:.0} %",
+            100.0 * (cpu_seconds(r.id()) - router_cpu0) / wall
+        );
+    }
     let rss_mb = daemons.iter().map(|d| peak_rss_mb(d.id())).sum();
     let (mut accepted, mut estimates, mut skipped, mut deferred) = (0, 0, 0, 0);
     let replies = session
@@ -750,7 +769,11 @@ async fn capacity(ks: &[usize], seconds: f64, stagger: bool, setup: Setup) {
             d.len() + r.missed
         );
         if !r.held() {
-            break;
+            // A fleet's rounds all run: the comparison between fleet sizes is the table.
+            if setup == Setup::Single {
+                break;
+            }
+            continue;
         }
         best = Some(k);
     }

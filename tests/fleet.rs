@@ -39,6 +39,9 @@ struct Seen {
     owner: Option<String>,
     epoch: Option<u64>,
     fit: Option<Fit>,
+    /// `learning`, `learnt` (absent: nominal).
+    #[serde(default)]
+    baseline: Option<String>,
 }
 
 /// An estimate and when it arrived.
@@ -53,9 +56,24 @@ fn daemon(router: u16) -> DaemonProc {
     let zcfg = repo("config/fleet-zenoh.json5").display().to_string();
     DaemonProc::spawn_with(
         router,
-        &["--fleet", "--zenoh-config", &zcfg, "-e", &ep, "--no-smooth"],
+        &[
+            "--fleet",
+            "--zenoh-config",
+            &zcfg,
+            "-e",
+            &ep,
+            "--no-smooth",
+            "--baseline",
+            "learn",
+            "--baseline-s",
+            BASELINE_S,
+        ],
     )
 }
+
+/// Seconds of samples each stream learns its baseline from (`--baseline learn`): learnt before
+/// the first kill, so that the takeovers carry it.
+const BASELINE_S: &str = "2";
 
 /// The daemons' status replies (one per daemon), as `kfml fleet status` gets them.
 async fn statuses(session: &zenoh::Session) -> Vec<kfml::service::stream::DaemonStatus> {
@@ -184,6 +202,27 @@ fn check_streams(by_stream: &HashMap<String, Vec<Arrival>>) -> usize {
                 );
             }
         }
+        // The learnt baseline goes with the stream: once an estimate is under it, no later one
+        // is learning again (the next owner has it from the fleet's replica).
+        let learnt_at = by_seq
+            .iter()
+            .find(|(_, es)| es.iter().any(|e| e.baseline.as_deref() == Some("learnt")))
+            .map(|(seq, _)| *seq);
+        let Some(learnt_at) = learnt_at else {
+            missing.push(format!("{stream}: no estimate under a learnt baseline"));
+            continue;
+        };
+        let relearning: Vec<u64> = by_seq
+            .range(learnt_at..)
+            .filter(|(_, es)| es.iter().any(|e| e.baseline.as_deref() != Some("learnt")))
+            .map(|(seq, _)| *seq)
+            .collect();
+        if !relearning.is_empty() {
+            missing.push(format!(
+                "{stream}: learning again after its baseline was learnt at seq {learnt_at}: seq {:?}",
+                &relearning[..relearning.len().min(5)]
+            ));
+        }
         // Settled: one owner over the last 3 s of samples.
         let late: HashSet<&str> = list
             .iter()
@@ -194,7 +233,7 @@ fn check_streams(by_stream: &HashMap<String, Vec<Arrival>>) -> usize {
     }
     assert!(
         missing.is_empty(),
-        "{} streams not contiguous: {:?}",
+        "{} streams not contiguous or relearning: {:?}",
         missing.len(),
         &missing[..missing.len().min(5)]
     );
@@ -547,6 +586,10 @@ async fn a_daemon_cut_off_and_back_leaves_no_gap() {
                 "-e",
                 &far,
                 "--no-smooth",
+                "--baseline",
+                "learn",
+                "--baseline-s",
+                BASELINE_S,
             ],
         ),
     ];

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use tokio::sync::Notify;
-use tracing::{error, info, warn};
+use tracing::{debug, error, info, warn};
 
 use crate::config::ServeConfig;
 
@@ -73,6 +73,8 @@ pub(super) struct FleetParts {
     subscribers: Vec<zenoh_ext::AdvancedSubscriber<()>>,
     /// The watch on the session's links (a cut, and the link back).
     link_watch: tokio::task::JoinHandle<()>,
+    /// The baseline replica's subscriber (kept declared).
+    baselines: zenoh::pubsub::Subscriber<()>,
 }
 
 /// A queryable with the default FIFO handler.
@@ -270,7 +272,7 @@ impl Daemon {
                 (
                     Some(f.token),
                     f.subscribers,
-                    Some((f.members, f.checkpoints)),
+                    Some((f.members, f.checkpoints, f.baselines)),
                     Some(task),
                     Some(f.link_watch),
                 )
@@ -483,6 +485,78 @@ async fn start_fleet(
             .map_err(zerr)
             .context("cannot subscribe to the checkpoints")?
     };
+    // Every stream's learnt baseline, kept by every daemon: the next owner of a stream goes on
+    // with the baseline its previous owner learnt (and answers gets on it).
+    let baseline_replica = {
+        let (store, model, window) = {
+            let r = lock(receiver);
+            (
+                r.baselines.clone(),
+                r.config.model.clone(),
+                r.config.estimator.window,
+            )
+        };
+        let k = keys.clone();
+        session
+            .declare_subscriber(keys.all("baseline"))
+            .callback(move |sample| {
+                let Some(id) = k.stream_of(sample.key_expr().as_str(), "baseline") else {
+                    return;
+                };
+                let b = serde_json::from_slice::<kfml_core::baseline::Baseline>(
+                    &sample.payload().to_bytes(),
+                );
+                match b {
+                    Ok(b) if b.check(&model, window).is_ok() => store.keep(id, Arc::new(b)),
+                    Ok(_) => debug!(stream = id, "a baseline for another model or window"),
+                    Err(e) => debug!(stream = id, "an unreadable baseline: {e}"),
+                }
+            })
+            .await
+            .map_err(zerr)
+            .context("cannot subscribe to the baselines")?
+    };
+    // The baselines learnt before this daemon joined: the replica starts complete (the daemons
+    // that learnt them may leave before this one takes their streams).
+    {
+        let (store, model, window) = {
+            let r = lock(receiver);
+            (
+                r.baselines.clone(),
+                r.config.model.clone(),
+                r.config.estimator.window,
+            )
+        };
+        match session
+            .get(keys.all("baseline"))
+            .timeout(fc.recover_timeout)
+            .await
+        {
+            Ok(replies) => {
+                let mut n = 0;
+                while let Ok(reply) = replies.recv_async().await {
+                    let Ok(s) = reply.result() else { continue };
+                    let Some(id) = keys.stream_of(s.key_expr().as_str(), "baseline") else {
+                        continue;
+                    };
+                    let b = serde_json::from_slice::<kfml_core::baseline::Baseline>(
+                        &s.payload().to_bytes(),
+                    );
+                    if let Ok(b) = b.map_err(|_| ()).and_then(|b| {
+                        b.check(&model, window).map_err(|_| ())?;
+                        Ok(b)
+                    }) {
+                        store.keep(id, Arc::new(b));
+                        n += 1;
+                    }
+                }
+                if n > 0 {
+                    info!(baselines = n, "the fleet's learnt baselines kept");
+                }
+            }
+            Err(e) => warn!("cannot get the fleet's baselines: {e}"),
+        }
+    }
     let checkpoint_queryable = session
         .declare_queryable(keys.all("checkpoint"))
         .await
@@ -531,6 +605,7 @@ async fn start_fleet(
     };
     Ok(FleetParts {
         link_watch,
+        baselines: baseline_replica,
         token,
         members,
         checkpoints,

@@ -153,6 +153,30 @@ pub struct Recovered {
     pub fetch: Duration,
     /// How long it waited before (the grace, other fetches).
     pub queued: Duration,
+    /// The stream's learnt baseline was fetched from the fleet (the estimator is made anew
+    /// with it).
+    pub baseline: bool,
+}
+
+/// Stream `stream`'s learnt baseline from the fleet (a get on `<prefix>/<stream>/baseline`,
+/// answered by its owner and every daemon's replica), when one fits `model` and `window`.
+pub async fn fetch_baseline(
+    session: &zenoh::Session,
+    prefix: &str,
+    stream: &str,
+    timeout: Duration,
+    model: &kfml_core::model::Model,
+    window: usize,
+) -> Option<kfml_core::baseline::Baseline> {
+    let key = Keys::new(prefix).baseline(stream);
+    get(session, &key, timeout, false)
+        .await
+        .0
+        .into_iter()
+        .filter_map(|s| {
+            serde_json::from_slice::<kfml_core::baseline::Baseline>(&s.payload().to_bytes()).ok()
+        })
+        .find(|b| b.check(model, window).is_ok())
 }
 
 /// Whether the session has a link to any router or peer: a daemon without one is cut off
@@ -162,19 +186,18 @@ pub async fn connected(session: &zenoh::Session) -> bool {
     info.routers_zid().await.next().is_some() || info.peers_zid().await.next().is_some()
 }
 
-/// Fetches what a takeover of `stream` needs: its checkpoint (from `store`, else — or also,
-/// when `fresh`: the store may have missed some while this daemon was cut off — a get on
-/// `<prefix>/<stream>/checkpoint`, answered by the other daemons and any storage) and the
-/// samples in its publishers' AdvancedPublisher caches (all of them: a takeover that comes late
-/// needs more than a span). Each get waits at most `timeout`.
-pub async fn recover(
+/// The latest checkpoint of `stream`: from `store`, else — or also, when `fresh`: the store may
+/// have missed some while this daemon was cut off — from a get on
+/// `<prefix>/<stream>/checkpoint`, answered by the other daemons and any storage (waiting at
+/// most `timeout`).
+pub async fn fetch_checkpoint(
     session: &zenoh::Session,
     prefix: &str,
     stream: &str,
     store: &CheckpointStore,
     timeout: Duration,
     fresh: bool,
-) -> Recovered {
+) -> Option<Checkpoint> {
     let keys = Keys::new(prefix);
     let mut checkpoint = store.get(stream);
     if checkpoint.is_none() || fresh {
@@ -195,6 +218,20 @@ pub async fn recover(
             }
         }
     }
+    checkpoint
+}
+
+/// Fetches what a takeover of `stream` needs after its `checkpoint`: the samples in its
+/// publishers' AdvancedPublisher caches (all of them: a takeover that comes late needs more
+/// than a span). Each get waits at most `timeout`.
+pub async fn recover(
+    session: &zenoh::Session,
+    prefix: &str,
+    stream: &str,
+    checkpoint: Option<Checkpoint>,
+    timeout: Duration,
+) -> Recovered {
+    let keys = Keys::new(prefix);
     let cache = |what: &str| format!("{}/@adv/pub/**", keys.stream(stream, what));
     let (input_key, measurement_key) = (cache("input"), cache("measurement"));
     let (inputs, measurements) = tokio::join!(
@@ -208,6 +245,7 @@ pub async fn recover(
         measurements: payloads(measurements.0),
         fetch: Duration::ZERO,
         queued: Duration::ZERO,
+        baseline: false,
     }
 }
 

@@ -21,7 +21,9 @@ use kfml_core::wire::BaselineStatus;
 use kfml_core::wire::{Checkpoint, InputSample, MeasurementSample};
 
 use super::baselines::BaselineStore;
-use super::fleet::{recover, CheckpointStore, Membership, Recovered, Ring};
+use super::fleet::{
+    fetch_baseline, fetch_checkpoint, recover, CheckpointStore, Membership, Recovered, Ring,
+};
 use super::intake::{parse_input, parse_measurement, Reason, Rejection};
 use super::pairing::{Pairing, Ready};
 use super::pool::FitPool;
@@ -111,6 +113,11 @@ pub(super) struct FleetState {
 /// How long after a reconnection a takeover asks for the latest checkpoint instead of trusting
 /// the replica.
 const FRESH_AFTER_CUT: Duration = Duration::from_secs(30);
+
+/// For this long after the daemon started, a stream without a checkpoint anywhere is still
+/// rebuilt from its publisher's cache (the daemon may be a restart, and the cache holds what was
+/// published meanwhile); later such a stream is new and starts at once.
+pub const STARTUP_FETCH: Duration = Duration::from_secs(10);
 
 /// The receive path: everything here is quick; fits run elsewhere.
 pub(super) struct Receiver {
@@ -291,6 +298,11 @@ impl Receiver {
             id.to_string(),
         );
         let permits = f.fetches.clone();
+        // A learnt baseline this daemon has no copy of (it joined after it was learnt) comes
+        // from the fleet with the checkpoint.
+        let baseline_wanted = (self.config.estimator.baseline != BaselineChoice::Nominal
+            && self.baselines.get(&id).is_none())
+        .then(|| (self.baselines.clone(), self.config.clone()));
         f.runtime.spawn(async move {
             // Nothing is taken over while this daemon is cut off: it waits for the link, then
             // asks again whether the stream is still its own.
@@ -324,14 +336,64 @@ impl Receiver {
                     return;
                 }
             }
+            // The learnt baseline, when the stream has a past (a checkpoint) and this daemon no
+            // copy of it.
+            let fetch_b = |checkpoint: bool| {
+                let (session, prefix, id) = (session.clone(), prefix.clone(), id.clone());
+                let wanted = baseline_wanted.clone().filter(|_| checkpoint);
+                async move {
+                    let Some((baselines, config)) = wanted else {
+                        return false;
+                    };
+                    let (model, window) = (&config.model, config.estimator.window);
+                    match fetch_baseline(&session, &prefix, &id, timeout, model, window).await {
+                        Some(b) => {
+                            baselines.keep(&id, Arc::new(b));
+                            true
+                        }
+                        None => false,
+                    }
+                }
+            };
             if let Some(ring) = ring {
+                let checkpoint = store.get(&id);
+                let baseline = fetch_b(checkpoint.is_some()).await;
                 let rec = Recovered {
-                    checkpoint: store.get(&id),
+                    checkpoint,
                     inputs: ring.inputs.into(),
                     measurements: ring.measurements.into(),
                     complete: true,
                     fetch: Duration::ZERO,
                     queued: started.elapsed(),
+                    baseline,
+                };
+                if let Some(rx) = receiver.upgrade() {
+                    lock(&rx).finish_recovery(&id, rec, Instant::now());
+                }
+                return;
+            }
+            let (fresh, young) = match receiver.upgrade() {
+                Some(rx) => {
+                    let r = lock(&rx);
+                    let fresh = r
+                        .fleet
+                        .as_ref()
+                        .and_then(|f| f.reconnected)
+                        .is_some_and(|t| t.elapsed() < FRESH_AFTER_CUT);
+                    (fresh, r.registry.started.elapsed() < STARTUP_FETCH)
+                }
+                None => return,
+            };
+            let checkpoint = fetch_checkpoint(&session, &prefix, &id, &store, timeout, fresh).await;
+            let baseline = fetch_b(checkpoint.is_some()).await;
+            // A stream no daemon has a checkpoint of is new: nobody estimated it lately, and
+            // its publisher's cache holds nothing to catch up on — unless this daemon has just
+            // started (a restart: the cache has what was published while it was down).
+            if checkpoint.is_none() && !young {
+                let rec = Recovered {
+                    complete: true,
+                    queued: started.elapsed(),
+                    ..Recovered::default()
                 };
                 if let Some(rx) = receiver.upgrade() {
                     lock(&rx).finish_recovery(&id, rec, Instant::now());
@@ -340,14 +402,8 @@ impl Receiver {
             }
             let _permit = permits.acquire().await;
             let queued = started.elapsed();
-            let fresh = receiver.upgrade().is_some_and(|rx| {
-                lock(&rx)
-                    .fleet
-                    .as_ref()
-                    .and_then(|f| f.reconnected)
-                    .is_some_and(|t| t.elapsed() < FRESH_AFTER_CUT)
-            });
-            let mut rec = recover(&session, &prefix, &id, &store, timeout, fresh).await;
+            let mut rec = recover(&session, &prefix, &id, checkpoint.clone(), timeout).await;
+            rec.baseline = baseline;
             // A stream with a checkpoint has cached samples: none means the get found no route
             // (this daemon's link is down for the moment); retry until the timeout.
             while rec.checkpoint.is_some()
@@ -355,8 +411,9 @@ impl Receiver {
                 && started.elapsed() < timeout
             {
                 tokio::time::sleep(Duration::from_millis(100)).await;
-                rec = recover(&session, &prefix, &id, &store, timeout, fresh).await;
+                rec = recover(&session, &prefix, &id, checkpoint.clone(), timeout).await;
                 rec.complete &= started.elapsed() < timeout;
+                rec.baseline = baseline;
             }
             if rec.checkpoint.is_some() && rec.measurements.is_empty() {
                 rec.complete = false;
@@ -431,9 +488,14 @@ impl Receiver {
             Some(c) => (Some(c.seq + 1), c.epoch + 1, c.t),
             None => (None, 0, f64::NEG_INFINITY),
         };
+        let fresh = rec.baseline.then(|| Box::new(self.new_estimator(id)));
         {
             let s = self.streams.get_mut(id).expect("recovering");
             s.epoch = epoch;
+            if let Some(est) = fresh {
+                // Made before the baseline came: made anew with it (nothing was stepped yet).
+                lock(&s.shared.work).jobs.push_back(Job::Reset(est));
+            }
             lock(&s.shared.work).jobs.push_back(Job::Resume {
                 next_seq,
                 epoch,
@@ -538,7 +600,8 @@ impl Receiver {
             .write()
             .unwrap_or_else(|p| p.into_inner())
             .remove(id);
-        self.baselines.evict(id);
+        // Its baseline stays in memory: the fleet's replica of every stream's baseline, for
+        // whoever owns the stream next (the daemon may well own it again).
         let start = {
             let mut w = lock(&s.shared.work);
             w.jobs.push_back(Job::HandOver {
