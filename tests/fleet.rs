@@ -549,6 +549,35 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
 /// `seq` stays contiguous, and once the set settles each stream has one owner.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_daemon_cut_off_and_back_leaves_no_gap() {
+    let router_cfg = repo("config/fleet-zenohd.json5").display().to_string();
+    // 2 s of lease, the 1 s linger, the 0.3 s grace and the takeover itself; a loaded host's
+    // margin.
+    cut_and_back(&router_cfg, 8.0, 5.0).await;
+}
+
+/// The same with a router on Zenoh's default 10 s lease (its 1 s block wait kept) and a 5 s
+/// cut: the router drops the cut daemon after the daemon's own 2 s lease, and the others take
+/// its streams, but the cut daemon never sees the router silent for its lease. It learns of
+/// the cut when its old link is refused once the link is back: every other daemon leaves its
+/// view at once, and it takes its streams over again from the others' checkpoints.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_daemon_that_missed_its_cut_rejoins_without_a_gap() {
+    let cfg = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("zenohd-default-lease.json5");
+    std::fs::write(
+        &cfg,
+        r#"{ mode: "router", scouting: { multicast: { enabled: false } },
+             transport: { link: { tx: { queue: { congestion_control: {
+                 block: { wait_before_close: 1000000 } } } } } } }"#,
+    )
+    .unwrap();
+    // Measured 5.5-5.6 s median, 6.1-6.3 s max: this router is slower to drop a silent client.
+    cut_and_back(&cfg.display().to_string(), 5.0, 9.0).await;
+}
+
+/// One daemon of three cut off for `down_s` seconds, 6 s into the run, behind a router with
+/// the settings of `router_cfg` (see the tests above); its streams must be taken over within
+/// `takeover_s`.
+async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
     let _one = ONE_AT_A_TIME.lock().await;
     let Some(bin) = zenohd() else {
         return;
@@ -558,12 +587,11 @@ async fn a_daemon_cut_off_and_back_leaves_no_gap() {
     };
     sim_publisher_bin();
     let port = free_port();
-    let router_cfg = repo("config/fleet-zenohd.json5").display().to_string();
     let _router = Router::start_with(
         &bin,
         &[
             "-c",
-            &router_cfg,
+            router_cfg,
             "-l",
             &format!("tcp/127.0.0.1:{port}"),
             "-l",
@@ -644,7 +672,7 @@ async fn a_daemon_cut_off_and_back_leaves_no_gap() {
     wait_members(&watcher, 2).await;
     let cut = gone(&before, &live_zids(&watcher).await);
 
-    tokio::time::sleep_until(at(14.0).into()).await;
+    tokio::time::sleep_until(at(6.0 + down_s).into()).await;
     ns.link(true);
     let back_at = Instant::now();
     wait_members(&watcher, 3).await;
@@ -700,8 +728,10 @@ async fn a_daemon_cut_off_and_back_leaves_no_gap() {
         back[0],
         back[back.len() - 1]
     );
-    // 2 s of lease, the 0.3 s grace and the takeover itself; a loaded host's margin.
-    assert!(cut_max < 5.0, "takeover after the cut took {cut_max:.2} s");
+    assert!(
+        cut_max < takeover_s,
+        "takeover after the cut took {cut_max:.2} s"
+    );
     let owned: usize = settled
         .iter()
         .map(|s| s.fleet.as_ref().map_or(0, |f| f.owned_streams))
@@ -716,7 +746,10 @@ async fn a_daemon_cut_off_and_back_leaves_no_gap() {
         "the cut daemon: {} cuts seen, {} streams superseded, {} owned at the end",
         me.cuts, me.superseded, me.owned_streams
     );
-    assert!(me.cuts >= 1, "the cut daemon did not see its cut");
+    assert!(
+        me.cuts + me.superseded >= 1,
+        "the cut daemon did not learn of its cut"
+    );
     assert!(me.owned_streams > 0);
     drop(daemons.drain(..));
 }

@@ -415,6 +415,9 @@ async fn start_fleet(
         receiver: Arc::downgrade(receiver),
         cut: false,
         reconnected: None,
+        last_members: 1,
+        left_full: None,
+        last_cut: None,
     });
     let token = session
         .liveliness()

@@ -108,7 +108,15 @@ pub(super) struct FleetState {
     /// When the link came back after a cut: takeovers for a while after it ask the fleet for
     /// the checkpoints this daemon's replica missed meanwhile.
     pub(super) reconnected: Option<Instant>,
+    /// Members in the view at the last change, and when the view last fell below three.
+    pub(super) last_members: usize,
+    pub(super) left_full: Option<Instant>,
+    /// When a cut was last counted.
+    pub(super) last_cut: Option<Instant>,
 }
+
+/// Every other member leaving the view within this long is a lost link, not departures.
+const COLLAPSE_WITHIN: Duration = Duration::from_millis(100);
 
 /// How long after a reconnection a takeover asks for the latest checkpoint instead of trusting
 /// the replica.
@@ -551,6 +559,32 @@ impl Receiver {
     /// After the live set changed: every stream this daemon no longer owns is handed over
     /// (its queued work finishes, then its owner's last checkpoint is put) and forgotten.
     pub(super) fn membership_changed(&mut self, now: Instant) {
+        let Some(f) = self.fleet.as_mut() else {
+            return;
+        };
+        // Every other member gone at once, from three or more: this daemon's session lost its
+        // link, whether or not the link watch saw it (a new link can be up within the poll). The
+        // others may have estimated its streams meanwhile, so they are given up and taken over
+        // again, from the fleet's latest checkpoints, once the grace shows who owns what.
+        let n = f.membership.members.len();
+        if f.last_members >= 3 && n < 3 {
+            f.left_full = Some(now);
+        }
+        f.last_members = n;
+        let collapsed = n == 1 && !f.cut && f.left_full.is_some_and(|t| now - t < COLLAPSE_WITHIN);
+        if collapsed {
+            f.reconnected = Some(now);
+            let ids: Vec<String> = self.streams.keys().cloned().collect();
+            for id in &ids {
+                self.give_up(id, now, false);
+            }
+            self.count_cut(now);
+            warn!(
+                streams = ids.len(),
+                "every other daemon vanished at once: taken for a lost link; the streams are \
+                 given up and taken over again from the fleet's latest checkpoints"
+            );
+        }
         let Some(f) = &self.fleet else {
             return;
         };
@@ -672,6 +706,17 @@ impl Receiver {
         }
     }
 
+    /// Counts a cut, once however many of its signs (the link watch, the view's collapse) came.
+    fn count_cut(&mut self, now: Instant) {
+        let Some(f) = self.fleet.as_mut() else {
+            return;
+        };
+        if f.last_cut.is_none_or(|t| now - t > Duration::from_secs(5)) {
+            self.registry.fleet.cuts.fetch_add(1, Ordering::Relaxed);
+        }
+        f.last_cut = Some(now);
+    }
+
     /// The session lost its last link: this daemon is cut off. Its streams are given up
     /// without a checkpoint (the fleet takes them over from the last one it has, and the
     /// samples since from the publishers' caches), and nothing is taken over until the link is
@@ -685,7 +730,7 @@ impl Receiver {
         for id in &ids {
             self.give_up(id, now, false);
         }
-        self.registry.fleet.cuts.fetch_add(1, Ordering::Relaxed);
+        self.count_cut(now);
         warn!(
             streams = ids.len(),
             "cut off: no link to any router or peer; the streams are given up until it is back"
