@@ -14,7 +14,8 @@ use kfml_io::zenoh_args::ZenohArgs;
 #[derive(Debug, Clone, clap::Subcommand)]
 pub enum FleetAction {
     /// Print every daemon on the prefix: its id, uptime, streams owned, samples dropped as
-    /// others', takeovers, hand-overs and changes of the live set (`--json`: the replies).
+    /// others', takeovers, hand-overs, changes of the live set, cuts and superseded streams
+    /// (`--json`: the replies).
     Status(FleetArgs),
 }
 
@@ -79,13 +80,22 @@ pub async fn statuses(
 /// The table `kfml fleet status` prints.
 pub fn table(daemons: &[DaemonStatus]) -> String {
     let mut s = format!(
-        "{:<34} {:>9} {:>8} {:>8} {:>10} {:>10} {:>10} {:>8}\n",
-        "daemon", "uptime_s", "members", "streams", "not_owned", "takeovers", "handed", "changes"
+        "{:<34} {:>9} {:>8} {:>8} {:>10} {:>10} {:>10} {:>8} {:>5} {:>10}\n",
+        "daemon",
+        "uptime_s",
+        "members",
+        "streams",
+        "not_owned",
+        "takeovers",
+        "handed",
+        "changes",
+        "cuts",
+        "superseded"
     );
     for d in daemons {
         let f = d.fleet.as_ref();
         s += &format!(
-            "{:<34} {:>9.1} {:>8} {:>8} {:>10} {:>10} {:>10} {:>8}\n",
+            "{:<34} {:>9.1} {:>8} {:>8} {:>10} {:>10} {:>10} {:>8} {:>5} {:>10}\n",
             d.zid,
             d.uptime_s,
             f.map_or("-".to_string(), |f| f.members.len().to_string()),
@@ -94,6 +104,8 @@ pub fn table(daemons: &[DaemonStatus]) -> String {
             f.map_or(0, |f| f.takeovers),
             f.map_or(0, |f| f.handed_over),
             f.map_or(0, |f| f.ownership_changes),
+            f.map_or(0, |f| f.cuts),
+            f.map_or(0, |f| f.superseded),
         );
     }
     let total: usize = daemons.iter().map(|d| d.daemon.streams).sum();
