@@ -39,6 +39,10 @@ pub const MAX_REFUSED_IDS: usize = 200_000;
 /// comes back: a link that drops and reconnects within it moves no stream.
 const LEAVE_GRACE: Duration = Duration::from_millis(300);
 
+/// The wait before taking a stream over again after a cut, unless the other daemon's final
+/// checkpoint ends it: the others hand the stream back only once they see this daemon again.
+const REJOIN_GRACE: Duration = Duration::from_millis(1500);
+
 /// Minimum interval between two rejection warnings of one stream.
 const LOG_INTERVAL: Duration = Duration::from_secs(1);
 
@@ -333,10 +337,18 @@ impl Receiver {
             // it is still ours then.
             // A clean hand-over's final checkpoint may come just after the token went (Zenoh
             // sends declarations ahead of data): it ends the wait at once.
+            // Just after a cut, the others hand the stream back only once they see this daemon
+            // again: a longer wait, which their final checkpoint ends.
+            let rejoining = receiver.upgrade().is_some_and(|rx| {
+                lock(&rx)
+                    .fleet
+                    .as_ref()
+                    .and_then(|f| f.reconnected)
+                    .is_some_and(|t| t.elapsed() < FRESH_AFTER_CUT)
+            });
+            let grace = if rejoining { REJOIN_GRACE } else { LEAVE_GRACE };
             if store.get(&id).is_some_and(|c| !c.handed_over) {
-                while started.elapsed() < LEAVE_GRACE
-                    && store.get(&id).is_some_and(|c| !c.handed_over)
-                {
+                while started.elapsed() < grace && store.get(&id).is_some_and(|c| !c.handed_over) {
                     tokio::time::sleep(Duration::from_millis(10)).await;
                 }
                 let Some(rx) = receiver.upgrade() else { return };
