@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use tokio::sync::Notify;
-use tracing::{debug, error, info, warn};
+use tracing::{error, info, warn};
 
 use crate::config::ServeConfig;
 
@@ -415,8 +415,6 @@ async fn start_fleet(
         receiver: Arc::downgrade(receiver),
         cut: false,
         reconnected: None,
-        last_members: 1,
-        left_full: None,
         last_cut: None,
     });
     let token = session
@@ -432,7 +430,7 @@ async fn start_fleet(
             let changed = r
                 .fleet
                 .as_mut()
-                .is_some_and(|f| f.membership.update(zid, alive));
+                .is_some_and(|f| f.membership.update(zid, alive, Instant::now()));
             if changed {
                 r.membership_changed(Instant::now());
             }
@@ -490,29 +488,23 @@ async fn start_fleet(
     };
     // Every stream's learnt baseline, kept by every daemon: the next owner of a stream goes on
     // with the baseline its previous owner learnt (and answers gets on it).
+    let (baselines, model, window) = {
+        let r = lock(receiver);
+        (
+            r.baselines.clone(),
+            r.config.model.clone(),
+            r.config.estimator.window,
+        )
+    };
     let baseline_replica = {
-        let (store, model, window) = {
-            let r = lock(receiver);
-            (
-                r.baselines.clone(),
-                r.config.model.clone(),
-                r.config.estimator.window,
-            )
-        };
-        let k = keys.clone();
+        let (k, store, model) = (keys.clone(), baselines.clone(), model.clone());
         session
             .declare_subscriber(keys.all("baseline"))
             .callback(move |sample| {
-                let Some(id) = k.stream_of(sample.key_expr().as_str(), "baseline") else {
-                    return;
-                };
-                let b = serde_json::from_slice::<kfml_core::baseline::Baseline>(
-                    &sample.payload().to_bytes(),
-                );
-                match b {
-                    Ok(b) if b.check(&model, window).is_ok() => store.keep(id, Arc::new(b)),
-                    Ok(_) => debug!(stream = id, "a baseline for another model or window"),
-                    Err(e) => debug!(stream = id, "an unreadable baseline: {e}"),
+                let id = k.stream_of(sample.key_expr().as_str(), "baseline");
+                if let (Some(id), Some(b)) = (id, fleet::fitting_baseline(&sample, &model, window))
+                {
+                    store.keep(id, Arc::new(b));
                 }
             })
             .await
@@ -521,44 +513,26 @@ async fn start_fleet(
     };
     // The baselines learnt before this daemon joined: the replica starts complete (the daemons
     // that learnt them may leave before this one takes their streams).
+    match session
+        .get(keys.all("baseline"))
+        .timeout(fc.recover_timeout)
+        .await
     {
-        let (store, model, window) = {
-            let r = lock(receiver);
-            (
-                r.baselines.clone(),
-                r.config.model.clone(),
-                r.config.estimator.window,
-            )
-        };
-        match session
-            .get(keys.all("baseline"))
-            .timeout(fc.recover_timeout)
-            .await
-        {
-            Ok(replies) => {
-                let mut n = 0;
-                while let Ok(reply) = replies.recv_async().await {
-                    let Ok(s) = reply.result() else { continue };
-                    let Some(id) = keys.stream_of(s.key_expr().as_str(), "baseline") else {
-                        continue;
-                    };
-                    let b = serde_json::from_slice::<kfml_core::baseline::Baseline>(
-                        &s.payload().to_bytes(),
-                    );
-                    if let Ok(b) = b.map_err(|_| ()).and_then(|b| {
-                        b.check(&model, window).map_err(|_| ())?;
-                        Ok(b)
-                    }) {
-                        store.keep(id, Arc::new(b));
-                        n += 1;
-                    }
-                }
-                if n > 0 {
-                    info!(baselines = n, "the fleet's learnt baselines kept");
+        Ok(replies) => {
+            let mut n = 0;
+            while let Ok(reply) = replies.recv_async().await {
+                let Ok(s) = reply.result() else { continue };
+                let id = keys.stream_of(s.key_expr().as_str(), "baseline");
+                if let (Some(id), Some(b)) = (id, fleet::fitting_baseline(s, &model, window)) {
+                    baselines.keep(id, Arc::new(b));
+                    n += 1;
                 }
             }
-            Err(e) => warn!("cannot get the fleet's baselines: {e}"),
+            if n > 0 {
+                info!(baselines = n, "the fleet's learnt baselines kept");
+            }
         }
+        Err(e) => warn!("cannot get the fleet's baselines: {e}"),
     }
     let checkpoint_queryable = session
         .declare_queryable(keys.all("checkpoint"))

@@ -68,7 +68,12 @@ pub struct Membership {
     pub members: Vec<String>,
     /// Times the set changed.
     pub changes: u64,
+    /// When the set last fell from three or more members to fewer.
+    left_full: Option<std::time::Instant>,
 }
+
+/// Every other member leaving the set within this long is a lost link, not departures.
+pub const COLLAPSE_WITHIN: Duration = Duration::from_millis(100);
 
 impl Membership {
     /// A fleet of one: this daemon.
@@ -77,7 +82,18 @@ impl Membership {
             me: me.to_string(),
             members: vec![me.to_string()],
             changes: 0,
+            left_full: None,
         }
+    }
+
+    /// Whether every other member left at once (within [`COLLAPSE_WITHIN`] of `now`, from
+    /// three or more): this daemon's session lost its link rather than the others all died.
+    /// A fleet of two cannot tell the one from the other.
+    pub fn collapsed(&self, now: std::time::Instant) -> bool {
+        self.members.len() == 1
+            && self
+                .left_full
+                .is_some_and(|t| now.saturating_duration_since(t) < COLLAPSE_WITHIN)
     }
 
     /// Whether this daemon owns `stream`.
@@ -85,8 +101,10 @@ impl Membership {
         owner(stream, &self.members) == Some(self.me.as_str())
     }
 
-    /// Adds (`alive`) or removes a member; whether the set changed. This daemon stays in it.
-    pub fn update(&mut self, zid: &str, alive: bool) -> bool {
+    /// Adds (`alive`) or removes a member at `now`; whether the set changed. This daemon stays
+    /// in it.
+    pub fn update(&mut self, zid: &str, alive: bool, now: std::time::Instant) -> bool {
+        let before = self.members.len();
         let pos = self.members.binary_search_by(|m| m.as_str().cmp(zid));
         let changed = match (alive, pos) {
             (true, Err(i)) => {
@@ -100,6 +118,9 @@ impl Membership {
             _ => false,
         };
         self.changes += changed as u64;
+        if before >= 3 && self.members.len() < 3 {
+            self.left_full = Some(now);
+        }
         changed
     }
 }
@@ -158,6 +179,22 @@ pub struct Recovered {
     pub baseline: bool,
 }
 
+/// The baseline a sample of `<prefix>/<stream>/baseline` carries (a put or a reply), when it
+/// reads and fits `model` and `window`.
+pub fn fitting_baseline(
+    sample: &Sample,
+    model: &kfml_core::model::Model,
+    window: usize,
+) -> Option<kfml_core::baseline::Baseline> {
+    let b = serde_json::from_slice::<kfml_core::baseline::Baseline>(&sample.payload().to_bytes())
+        .map_err(|e| debug!(key = %sample.key_expr(), "an unreadable baseline: {e}"))
+        .ok()?;
+    b.check(model, window)
+        .map_err(|e| debug!(key = %sample.key_expr(), "{e}"))
+        .ok()?;
+    Some(b)
+}
+
 /// Stream `stream`'s learnt baseline from the fleet (a get on `<prefix>/<stream>/baseline`,
 /// answered by its owner and every daemon's replica), when one fits `model` and `window`.
 pub async fn fetch_baseline(
@@ -172,11 +209,8 @@ pub async fn fetch_baseline(
     get(session, &key, timeout, false)
         .await
         .0
-        .into_iter()
-        .filter_map(|s| {
-            serde_json::from_slice::<kfml_core::baseline::Baseline>(&s.payload().to_bytes()).ok()
-        })
-        .find(|b| b.check(model, window).is_ok())
+        .iter()
+        .find_map(|s| fitting_baseline(s, model, window))
 }
 
 /// Whether the session has a link to any router or peer: a daemon without one is cut off
@@ -372,14 +406,42 @@ mod tests {
 
     #[test]
     fn membership_keeps_itself_and_counts_changes() {
+        let now = std::time::Instant::now();
         let mut m = Membership::new("b");
         assert!(m.owns("anything"));
-        assert!(m.update("a", true));
-        assert!(!m.update("a", true));
-        assert!(!m.update("b", false), "this daemon stays a member");
+        assert!(m.update("a", true, now));
+        assert!(!m.update("a", true, now));
+        assert!(!m.update("b", false, now), "this daemon stays a member");
         assert_eq!(m.members, ["a", "b"]);
-        assert!(m.update("a", false));
+        assert!(m.update("a", false, now));
         assert_eq!((m.members.len(), m.changes), (1, 2));
+        assert!(
+            !m.collapsed(now),
+            "one departure from two is not a collapse"
+        );
+    }
+
+    #[test]
+    fn every_other_member_gone_at_once_is_a_collapse() {
+        let t = std::time::Instant::now();
+        let ms = |d: u64| t + Duration::from_millis(d);
+        let mut m = Membership::new("b");
+        for z in ["a", "c"] {
+            m.update(z, true, t);
+        }
+        // Both others within a few ms: a lost link.
+        m.update("a", false, ms(1000));
+        assert!(!m.collapsed(ms(1000)), "one left, one is still there");
+        m.update("c", false, ms(1004));
+        assert!(m.collapsed(ms(1004)));
+        assert!(!m.collapsed(ms(1200)), "past the window it is history");
+        // One after the other, seconds apart: two departures.
+        for z in ["a", "c"] {
+            m.update(z, true, ms(2000));
+        }
+        m.update("a", false, ms(3000));
+        m.update("c", false, ms(5000));
+        assert!(!m.collapsed(ms(5000)));
     }
 
     #[test]

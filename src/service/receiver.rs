@@ -91,6 +91,28 @@ pub(super) struct RecvStream {
     pub(super) epoch: u64,
 }
 
+/// Fetches stream `id`'s learnt baseline from the fleet into `wanted`'s store (the store and
+/// the daemon's config, when the stream has a past and this daemon no copy); whether it did.
+async fn take_baseline(
+    session: &zenoh::Session,
+    prefix: &str,
+    id: &str,
+    timeout: Duration,
+    wanted: Option<(Arc<BaselineStore>, Arc<ServeConfig>)>,
+) -> bool {
+    let Some((baselines, config)) = wanted else {
+        return false;
+    };
+    let (model, window) = (&config.model, config.estimator.window);
+    match fetch_baseline(session, prefix, id, timeout, model, window).await {
+        Some(b) => {
+            baselines.keep(id, Arc::new(b));
+            true
+        }
+        None => false,
+    }
+}
+
 /// The receiver's part of fleet mode ([`super::fleet`]).
 pub(super) struct FleetState {
     /// Who is alive, and so who owns what.
@@ -112,15 +134,9 @@ pub(super) struct FleetState {
     /// When the link came back after a cut: takeovers for a while after it ask the fleet for
     /// the checkpoints this daemon's replica missed meanwhile.
     pub(super) reconnected: Option<Instant>,
-    /// Members in the view at the last change, and when the view last fell below three.
-    pub(super) last_members: usize,
-    pub(super) left_full: Option<Instant>,
     /// When a cut was last counted.
     pub(super) last_cut: Option<Instant>,
 }
-
-/// Every other member leaving the view within this long is a lost link, not departures.
-const COLLAPSE_WITHIN: Duration = Duration::from_millis(100);
 
 /// How long after a reconnection a takeover asks for the latest checkpoint instead of trusting
 /// the replica.
@@ -316,6 +332,11 @@ impl Receiver {
             && self.baselines.get(&id).is_none())
         .then(|| (self.baselines.clone(), self.config.clone()));
         f.runtime.spawn(async move {
+            let finish = |rec: Recovered| {
+                if let Some(rx) = receiver.upgrade() {
+                    lock(&rx).finish_recovery(&id, rec, Instant::now());
+                }
+            };
             // Nothing is taken over while this daemon is cut off: it waits for the link, then
             // asks again whether the stream is still its own.
             let mut waited = false;
@@ -323,29 +344,29 @@ impl Receiver {
                 tokio::time::sleep(Duration::from_millis(100)).await;
                 waited = true;
             }
-            if waited {
+            // Just after a cut (`rejoining`), the checkpoints come from the fleet rather than
+            // this daemon's replica, which missed those put meanwhile; a daemon just started
+            // (`young`) may be a restart.
+            let (rejoining, young) = {
                 let Some(rx) = receiver.upgrade() else { return };
-                if !lock(&rx).still_ours(&id) {
+                let mut r = lock(&rx);
+                if waited && !r.still_ours(&id) {
                     return;
                 }
-            }
-            // A few fetches at a time: a burst of takeovers (a daemon gone, 1/k of the fleet)
-            // would otherwise time out on the router's reply throughput.
-            let started = Instant::now();
-            // A stream whose owner vanished without handing it over: wait out a short
-            // disconnection (a missed lease under load, a flapping link), and take it only if
-            // it is still ours then.
-            // A clean hand-over's final checkpoint may come just after the token went (Zenoh
-            // sends declarations ahead of data): it ends the wait at once.
-            // Just after a cut, the others hand the stream back only once they see this daemon
-            // again: a longer wait, which their final checkpoint ends.
-            let rejoining = receiver.upgrade().is_some_and(|rx| {
-                lock(&rx)
+                let rejoining = r
                     .fleet
                     .as_ref()
                     .and_then(|f| f.reconnected)
-                    .is_some_and(|t| t.elapsed() < FRESH_AFTER_CUT)
-            });
+                    .is_some_and(|t| t.elapsed() < FRESH_AFTER_CUT);
+                (rejoining, r.registry.started.elapsed() < STARTUP_FETCH)
+            };
+            let started = Instant::now();
+            // A stream whose owner vanished without handing it over: wait out a short
+            // disconnection (a missed lease under load, a flapping link), and take it only if
+            // it is still ours then. A clean hand-over's final checkpoint may come just after
+            // the token went (Zenoh sends declarations ahead of data): it ends the wait at once.
+            // Just after a cut, the others hand the stream back only once they see this daemon
+            // again: a longer wait, which their final checkpoint ends.
             let grace = if rejoining { REJOIN_GRACE } else { LEAVE_GRACE };
             if store.get(&id).is_some_and(|c| !c.handed_over) {
                 while started.elapsed() < grace && store.get(&id).is_some_and(|c| !c.handed_over) {
@@ -356,74 +377,40 @@ impl Receiver {
                     return;
                 }
             }
-            // The learnt baseline, when the stream has a past (a checkpoint) and this daemon no
-            // copy of it.
-            let fetch_b = |checkpoint: bool| {
-                let (session, prefix, id) = (session.clone(), prefix.clone(), id.clone());
-                let wanted = baseline_wanted.clone().filter(|_| checkpoint);
-                async move {
-                    let Some((baselines, config)) = wanted else {
-                        return false;
-                    };
-                    let (model, window) = (&config.model, config.estimator.window);
-                    match fetch_baseline(&session, &prefix, &id, timeout, model, window).await {
-                        Some(b) => {
-                            baselines.keep(&id, Arc::new(b));
-                            true
-                        }
-                        None => false,
-                    }
-                }
-            };
             if let Some(ring) = ring {
                 let checkpoint = store.get(&id);
-                let baseline = fetch_b(checkpoint.is_some()).await;
-                let rec = Recovered {
+                let wanted = baseline_wanted.filter(|_| checkpoint.is_some());
+                finish(Recovered {
                     checkpoint,
                     inputs: ring.inputs.into(),
                     measurements: ring.measurements.into(),
                     complete: true,
                     fetch: Duration::ZERO,
                     queued: started.elapsed(),
-                    baseline,
-                };
-                if let Some(rx) = receiver.upgrade() {
-                    lock(&rx).finish_recovery(&id, rec, Instant::now());
-                }
+                    baseline: take_baseline(&session, &prefix, &id, timeout, wanted).await,
+                });
                 return;
             }
-            let (fresh, young) = match receiver.upgrade() {
-                Some(rx) => {
-                    let r = lock(&rx);
-                    let fresh = r
-                        .fleet
-                        .as_ref()
-                        .and_then(|f| f.reconnected)
-                        .is_some_and(|t| t.elapsed() < FRESH_AFTER_CUT);
-                    (fresh, r.registry.started.elapsed() < STARTUP_FETCH)
-                }
-                None => return,
-            };
-            let checkpoint = fetch_checkpoint(&session, &prefix, &id, &store, timeout, fresh).await;
-            let baseline = fetch_b(checkpoint.is_some()).await;
+            let checkpoint =
+                fetch_checkpoint(&session, &prefix, &id, &store, timeout, rejoining).await;
+            let wanted = baseline_wanted.filter(|_| checkpoint.is_some());
+            let baseline = take_baseline(&session, &prefix, &id, timeout, wanted).await;
             // A stream no daemon has a checkpoint of is new: nobody estimated it lately, and
             // its publisher's cache holds nothing to catch up on — unless this daemon has just
             // started (a restart: the cache has what was published while it was down).
             if checkpoint.is_none() && !young {
-                let rec = Recovered {
+                finish(Recovered {
                     complete: true,
                     queued: started.elapsed(),
                     ..Recovered::default()
-                };
-                if let Some(rx) = receiver.upgrade() {
-                    lock(&rx).finish_recovery(&id, rec, Instant::now());
-                }
+                });
                 return;
             }
+            // A few fetches at a time: a burst of takeovers (a daemon gone, 1/k of the fleet)
+            // would otherwise time out on the router's reply throughput.
             let _permit = permits.acquire().await;
             let queued = started.elapsed();
             let mut rec = recover(&session, &prefix, &id, checkpoint.clone(), timeout).await;
-            rec.baseline = baseline;
             // A stream with a checkpoint has cached samples: none means the get found no route
             // (this daemon's link is down for the moment); retry until the timeout.
             while rec.checkpoint.is_some()
@@ -433,16 +420,14 @@ impl Receiver {
                 tokio::time::sleep(Duration::from_millis(100)).await;
                 rec = recover(&session, &prefix, &id, checkpoint.clone(), timeout).await;
                 rec.complete &= started.elapsed() < timeout;
-                rec.baseline = baseline;
             }
             if rec.checkpoint.is_some() && rec.measurements.is_empty() {
                 rec.complete = false;
             }
+            rec.baseline = baseline;
             rec.fetch = started.elapsed() - queued;
             rec.queued = queued;
-            if let Some(rx) = receiver.upgrade() {
-                lock(&rx).finish_recovery(&id, rec, Instant::now());
-            }
+            finish(rec);
         });
     }
 
@@ -574,25 +559,16 @@ impl Receiver {
         let Some(f) = self.fleet.as_mut() else {
             return;
         };
-        // Every other member gone at once, from three or more: this daemon's session lost its
-        // link, whether or not the link watch saw it (a new link can be up within the poll). The
-        // others may have estimated its streams meanwhile, so they are given up and taken over
-        // again, from the fleet's latest checkpoints, once the grace shows who owns what.
-        let n = f.membership.members.len();
-        if f.last_members >= 3 && n < 3 {
-            f.left_full = Some(now);
-        }
-        f.last_members = n;
-        let collapsed = n == 1 && !f.cut && f.left_full.is_some_and(|t| now - t < COLLAPSE_WITHIN);
-        if collapsed {
+        // Every other member gone at once: this daemon's session lost its link, whether or not
+        // the link watch saw it (a new link can be up within the poll). The others may have
+        // estimated its streams meanwhile, so they are given up and taken over again, from the
+        // fleet's latest checkpoints, once the grace shows who owns what.
+        if !f.cut && f.membership.collapsed(now) {
             f.reconnected = Some(now);
-            let ids: Vec<String> = self.streams.keys().cloned().collect();
-            for id in &ids {
-                self.give_up(id, now, false);
-            }
+            let n = self.give_up_all(now);
             self.count_cut(now);
             warn!(
-                streams = ids.len(),
+                streams = n,
                 "every other daemon vanished at once: taken for a lost link; the streams are \
                  given up and taken over again from the fleet's latest checkpoints"
             );
@@ -660,6 +636,15 @@ impl Receiver {
             self.pool.submit(s.shared.clone());
         }
         self.others.entry(id.to_string()).or_default();
+    }
+
+    /// Gives every stream up without a checkpoint (this daemon lost its link); how many.
+    fn give_up_all(&mut self, now: Instant) -> usize {
+        let ids: Vec<String> = self.streams.keys().cloned().collect();
+        for id in &ids {
+            self.give_up(id, now, false);
+        }
+        ids.len()
     }
 
     /// Takes over every stream of `others` this daemon now owns.
@@ -738,13 +723,10 @@ impl Receiver {
             return;
         };
         f.cut = true;
-        let ids: Vec<String> = self.streams.keys().cloned().collect();
-        for id in &ids {
-            self.give_up(id, now, false);
-        }
+        let n = self.give_up_all(now);
         self.count_cut(now);
         warn!(
-            streams = ids.len(),
+            streams = n,
             "cut off: no link to any router or peer; the streams are given up until it is back"
         );
     }
