@@ -196,8 +196,14 @@ impl DigestPublisher {
         &self.buffer
     }
 
-    /// Puts what is left and stops the thread (blocks until it has).
-    pub fn stop(mut self) {
+    /// Puts what is left and stops the thread (blocks until it has; dropping does the same).
+    pub fn stop(self) {
+        drop(self);
+    }
+}
+
+impl Drop for DigestPublisher {
+    fn drop(&mut self) {
         self.buffer.stop();
         if let Some(t) = self.thread.take() {
             let _ = t.join();
