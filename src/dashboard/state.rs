@@ -158,7 +158,7 @@ struct Update<'a> {
     stream: &'a str,
     t: f64,
     seq: u64,
-    /// Parameter names, the order of `p` and `s`.
+    /// Parameter names, the order of `p` and `s` (read only when the stream is new).
     names: &'a [String],
     p: &'a [f64],
     s: &'a [Option<f64>],
@@ -657,7 +657,11 @@ impl Fleet {
     /// unless the stream's clock started over. True when the stream's fault state changed (the
     /// push channels then go before their next tick).
     pub fn estimate(&mut self, e: EstimateView, w: f64) -> bool {
-        let names: Vec<String> = e.parameters.keys().cloned().collect();
+        // The names are read only for a stream seen for the first time.
+        let names: Vec<String> = match self.streams.contains_key(&e.stream) {
+            true => vec![],
+            false => e.parameters.keys().cloned().collect(),
+        };
         let p: Vec<f64> = e.parameters.values().copied().collect();
         let s: Vec<Option<f64>> = e.std.values().copied().collect();
         let pv: Vec<f64> = match &e.adequacy {
@@ -733,7 +737,7 @@ impl Fleet {
             self.alpha = Some(a);
         }
         let names = e.names;
-        let tests = if e.adequate.is_some() { e.pv.len() } else { 0 };
+        let tests = e.pv.len();
         if !self.streams.contains_key(e.stream) {
             let outputs: Vec<String> = match output {
                 Some(o) => o.model().outputs.clone(),
@@ -845,8 +849,7 @@ impl Fleet {
             _ => 0.0,
         });
         vals.push(mask as f32);
-        let pv = if e.adequate.is_some() { e.pv } else { &[] };
-        vals.extend((0..l.tests).map(|i| pv.get(i).map_or(f32::NAN, |&v| v as f32)));
+        vals.extend((0..l.tests).map(|i| e.pv.get(i).map_or(f32::NAN, |&v| v as f32)));
         for i in 0..l.outputs {
             let y = meas.as_ref().and_then(|m| m.1.get(i).copied());
             vals.push(y.map_or(f32::NAN, |v| v as f32));
