@@ -88,16 +88,14 @@ fn cpu_latency_args() -> Vec<String> {
         .unwrap_or_default()
 }
 
-/// Starts `kfml serve` with the shipped config on its own port.
-fn spawn_daemon(port: u16, max_streams: usize) -> Child {
+/// Starts `kfml serve` with the shipped config, `args` (the Zenoh endpoints and mode), the
+/// stream limit, the CPU latency request and `KFML_E2E_DAEMON_ARGS`.
+fn spawn_serve(args: &[&str], max_streams: usize) -> Child {
     Command::new(kfml_bin())
         .args(["serve", "-c"])
         .arg(repo("config/kfml.json"))
-        .args([
-            "-l",
-            &format!("tcp/127.0.0.1:{port}"),
-            "--no-multicast-scouting",
-        ])
+        .args(args)
+        .arg("--no-multicast-scouting")
         .args(["--max-streams", &max_streams.to_string()])
         .args(cpu_latency_args())
         // Extra daemon flags to compare settings (`KFML_E2E_DAEMON_ARGS="--search-defer-ms 20"`).
@@ -111,6 +109,11 @@ fn spawn_daemon(port: u16, max_streams: usize) -> Child {
         .stderr(Stdio::inherit())
         .spawn()
         .expect("spawn kfml serve")
+}
+
+/// Starts `kfml serve` listening on its own port.
+fn spawn_daemon(port: u16, max_streams: usize) -> Child {
+    spawn_serve(&["-l", &format!("tcp/127.0.0.1:{port}")], max_streams)
 }
 
 /// CPU seconds (user + system) of a process so far, from /proc (USER_HZ = 100).
@@ -417,15 +420,15 @@ fn zenohd_bin() -> PathBuf {
         })
 }
 
-/// A zenohd with the fleet's settings on 127.0.0.1:`port`.
-fn spawn_router(port: u16) -> Child {
+/// A zenohd with the fleet's settings on 127.0.0.1:`port`, once it accepts connections.
+async fn spawn_router(port: u16) -> Child {
     let bin = zenohd_bin();
     assert!(
         bin.exists(),
         "{} missing: run .ci/run, or set KFML_ZENOHD",
         bin.display()
     );
-    Command::new(bin)
+    let router = Command::new(bin)
         .arg("-c")
         .arg(repo("config/fleet-zenohd.json5"))
         .args([
@@ -436,32 +439,23 @@ fn spawn_router(port: u16) -> Child {
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
-        .expect("spawn zenohd")
+        .expect("spawn zenohd");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(Instant::now() < deadline, "zenohd not listening");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    router
 }
 
 /// A `kfml serve --fleet`, a client of the router on `port`.
 fn spawn_fleet_daemon(port: u16, max_streams: usize) -> Child {
-    Command::new(kfml_bin())
-        .args(["serve", "-c"])
-        .arg(repo("config/kfml.json"))
-        .args(["--fleet", "--zenoh-config"])
-        .arg(repo("config/fleet-zenoh.json5"))
-        .args([
-            "-e",
-            &format!("tcp/127.0.0.1:{port}"),
-            "--no-multicast-scouting",
-        ])
-        .args(["--max-streams", &max_streams.to_string()])
-        .args(
-            std::env::var("KFML_E2E_DAEMON_ARGS")
-                .unwrap_or_default()
-                .split_whitespace(),
-        )
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn kfml serve --fleet")
+    let zenoh = repo("config/fleet-zenoh.json5").display().to_string();
+    let router = format!("tcp/127.0.0.1:{port}");
+    spawn_serve(
+        &["--fleet", "--zenoh-config", &zenoh, "-e", &router],
+        max_streams,
+    )
 }
 
 /// A client session of the router on `port`.
@@ -503,12 +497,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
             (vec![d], None, session)
         }
         Setup::Fleet(n) => {
-            let router = spawn_router(port);
-            let deadline = Instant::now() + Duration::from_secs(10);
-            while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-                assert!(Instant::now() < deadline, "zenohd not listening");
-                tokio::time::sleep(Duration::from_millis(20)).await;
-            }
+            let router = spawn_router(port).await;
             let ds: Vec<Child> = (0..n).map(|_| spawn_fleet_daemon(port, k + 16)).collect();
             let session = open_client(port).await;
             wait_fleet(&session, n).await;
@@ -1222,12 +1211,7 @@ async fn fleet_kills(kills: usize) {
     let seconds = 10.0 + every * kills as f64;
     let scen = scenario_file(seconds);
     let port = free_local_port().unwrap();
-    let mut router = spawn_router(port);
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(Instant::now() < deadline, "zenohd not listening");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    let mut router = spawn_router(port).await;
     let mut daemons: Vec<Child> = (0..3)
         .map(|_| spawn_fleet_daemon(port, STREAMS + 16))
         .collect();
