@@ -51,24 +51,113 @@ struct Arrival {
     at: Instant,
 }
 
-fn daemon(router: u16) -> DaemonProc {
-    let ep = format!("tcp/127.0.0.1:{router}");
+/// The flags of every daemon of these tests: fleet mode, a client of the router at `endpoint`,
+/// learning its baselines.
+fn fleet_args(endpoint: &str) -> Vec<String> {
     let zcfg = repo("config/fleet-zenoh.json5").display().to_string();
-    DaemonProc::spawn_with(
-        router,
-        &[
-            "--fleet",
-            "--zenoh-config",
-            &zcfg,
-            "-e",
-            &ep,
-            "--no-smooth",
-            "--baseline",
-            "learn",
-            "--baseline-s",
-            BASELINE_S,
-        ],
-    )
+    [
+        "--fleet",
+        "--zenoh-config",
+        &zcfg,
+        "-e",
+        endpoint,
+        "--no-smooth",
+        "--baseline",
+        "learn",
+        "--baseline-s",
+        BASELINE_S,
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+fn daemon(router: u16) -> DaemonProc {
+    let args = fleet_args(&format!("tcp/127.0.0.1:{router}"));
+    DaemonProc::spawn_with(router, &args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// Every estimate published on `kfml/*/estimate` and when it arrived, while the subscriber is
+/// kept.
+async fn watch_estimates(
+    watcher: &zenoh::Session,
+) -> (zenoh::pubsub::Subscriber<()>, Arc<Mutex<Vec<Arrival>>>) {
+    let got: Arc<Mutex<Vec<Arrival>>> = Arc::default();
+    let sink = got.clone();
+    let sub = watcher
+        .declare_subscriber("kfml/*/estimate")
+        .callback(move |s| {
+            let e: Seen = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
+            sink.lock().unwrap().push(Arrival {
+                e,
+                at: Instant::now(),
+            });
+        })
+        .await
+        .unwrap();
+    (sub, got)
+}
+
+/// Starts `sim-publisher --streams 300 --stagger` (case a, 31.4 s at 10 Hz) through the router
+/// on `port`; returns it once the first estimates came, with that moment (the run's clock).
+async fn start_run(port: u16, got: &Mutex<Vec<Arrival>>) -> (std::process::Child, Instant) {
+    let sim = Command::new(sim_publisher_bin())
+        .arg("--scenario")
+        .arg(repo("config/scenarios/case-a.json"))
+        .args([
+            "--streams",
+            &STREAMS.to_string(),
+            "--speed",
+            "1",
+            "--stagger",
+        ])
+        .args(["--no-truth", "--wait", "20"])
+        .args(["-m", "client", "-e", &format!("tcp/127.0.0.1:{port}")])
+        .arg("--no-multicast-scouting")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn sim-publisher");
+    let start = Instant::now();
+    while got.lock().unwrap().len() < STREAMS {
+        assert!(start.elapsed() < Duration::from_secs(30), "no estimates");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    (sim, Instant::now())
+}
+
+/// Waits for the publisher to end cleanly and the estimates to stop coming (a loaded host may
+/// still be catching up); every estimate of the run by stream, one entry per stream.
+async fn end_run(
+    sim: std::process::Child,
+    got: &Mutex<Vec<Arrival>>,
+    t0: Instant,
+) -> HashMap<String, Vec<Arrival>> {
+    let out = tokio::task::spawn_blocking(move || sim.wait_with_output())
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "sim-publisher: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut last = (got.lock().unwrap().len(), Instant::now());
+    while last.1.elapsed() < Duration::from_secs(2) && t0.elapsed() < Duration::from_secs(90) {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let n = got.lock().unwrap().len();
+        if n != last.0 {
+            last = (n, Instant::now());
+        }
+    }
+    let mut by_stream: HashMap<String, Vec<Arrival>> = HashMap::new();
+    for a in got.lock().unwrap().iter() {
+        by_stream
+            .entry(a.e.stream.clone())
+            .or_default()
+            .push(a.clone());
+    }
+    assert_eq!(by_stream.len(), STREAMS, "streams with estimates");
+    by_stream
 }
 
 /// Seconds of samples each stream learns its baseline from (`--baseline learn`): learnt before
@@ -374,44 +463,9 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
         z
     };
 
-    let got: Arc<Mutex<Vec<Arrival>>> = Arc::default();
-    let sink = got.clone();
-    let _sub = watcher
-        .declare_subscriber("kfml/*/estimate")
-        .callback(move |s| {
-            let e: Seen = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
-            sink.lock().unwrap().push(Arrival {
-                e,
-                at: Instant::now(),
-            });
-        })
-        .await
-        .unwrap();
+    let (_sub, got) = watch_estimates(&watcher).await;
 
-    let sim = Command::new(sim_publisher_bin())
-        .arg("--scenario")
-        .arg(repo("config/scenarios/case-a.json"))
-        .args([
-            "--streams",
-            &STREAMS.to_string(),
-            "--speed",
-            "1",
-            "--stagger",
-        ])
-        .args(["--no-truth", "--wait", "20"])
-        .args(["-m", "client", "-e", &format!("tcp/127.0.0.1:{port}")])
-        .arg("--no-multicast-scouting")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn sim-publisher");
-    // The first estimates mean the run is under way.
-    let start = Instant::now();
-    while got.lock().unwrap().len() < STREAMS {
-        assert!(start.elapsed() < Duration::from_secs(30), "no estimates");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    let t0 = Instant::now();
+    let (sim, t0) = start_run(port, &got).await;
     let at = |s: f64| t0 + Duration::from_secs_f64(s);
 
     // 1. SIGKILL the first daemon 6 s in.
@@ -455,24 +509,7 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
     dump.0.lock().unwrap().push(daemons[2].stderr.clone());
     wait_members(&watcher, 3).await;
 
-    let out = tokio::task::spawn_blocking(move || sim.wait_with_output())
-        .await
-        .unwrap()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "sim-publisher: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    // Until the estimates stop coming (a loaded host may still be catching up).
-    let mut last = (got.lock().unwrap().len(), Instant::now());
-    while last.1.elapsed() < Duration::from_secs(2) && t0.elapsed() < Duration::from_secs(90) {
-        tokio::time::sleep(Duration::from_millis(200)).await;
-        let n = got.lock().unwrap().len();
-        if n != last.0 {
-            last = (n, Instant::now());
-        }
-    }
+    let by_stream = end_run(sim, &got, t0).await;
     let settled = statuses(&watcher).await;
     let table = Command::new(kfml_bin())
         .args([
@@ -493,12 +530,6 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
         "kfml fleet status: {table}"
     );
 
-    let all = got.lock().unwrap().clone();
-    let mut by_stream: HashMap<String, Vec<Arrival>> = HashMap::new();
-    for a in all {
-        by_stream.entry(a.e.stream.clone()).or_default().push(a);
-    }
-    assert_eq!(by_stream.len(), STREAMS, "streams with estimates");
     let duplicates = check_streams(&by_stream);
     eprintln!("duplicates (marked by epoch): {duplicates}");
 
@@ -599,26 +630,14 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
         ],
     );
     wait_listening(port).await;
-    let zcfg = repo("config/fleet-zenoh.json5").display().to_string();
-    let far = format!("tcp/{}:{port}", ns.host_ip);
+    let far_args = fleet_args(&format!("tcp/{}:{port}", ns.host_ip));
     let mut daemons = vec![
         daemon(port),
         daemon(port),
         DaemonProc::spawn_in(
             &["ip", "netns", "exec", &ns.name],
             port,
-            &[
-                "--fleet",
-                "--zenoh-config",
-                &zcfg,
-                "-e",
-                &far,
-                "--no-smooth",
-                "--baseline",
-                "learn",
-                "--baseline-s",
-                BASELINE_S,
-            ],
+            &far_args.iter().map(String::as_str).collect::<Vec<_>>(),
         ),
     ];
     let _dump = LogDump(Mutex::new(
@@ -627,42 +646,8 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
     let watcher = open_mode("client", Some(port), None).await;
     wait_members(&watcher, 3).await;
 
-    let got: Arc<Mutex<Vec<Arrival>>> = Arc::default();
-    let sink = got.clone();
-    let _sub = watcher
-        .declare_subscriber("kfml/*/estimate")
-        .callback(move |s| {
-            let e: Seen = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
-            sink.lock().unwrap().push(Arrival {
-                e,
-                at: Instant::now(),
-            });
-        })
-        .await
-        .unwrap();
-    let sim = Command::new(sim_publisher_bin())
-        .arg("--scenario")
-        .arg(repo("config/scenarios/case-a.json"))
-        .args([
-            "--streams",
-            &STREAMS.to_string(),
-            "--speed",
-            "1",
-            "--stagger",
-        ])
-        .args(["--no-truth", "--wait", "20"])
-        .args(["-m", "client", "-e", &format!("tcp/127.0.0.1:{port}")])
-        .arg("--no-multicast-scouting")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn sim-publisher");
-    let start = Instant::now();
-    while got.lock().unwrap().len() < STREAMS {
-        assert!(start.elapsed() < Duration::from_secs(30), "no estimates");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    let t0 = Instant::now();
+    let (_sub, got) = watch_estimates(&watcher).await;
+    let (sim, t0) = start_run(port, &got).await;
     let at = |s: f64| t0 + Duration::from_secs_f64(s);
 
     tokio::time::sleep_until(at(6.0).into()).await;
@@ -681,30 +666,8 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
         back_at.elapsed().as_secs_f64()
     );
 
-    let out = tokio::task::spawn_blocking(move || sim.wait_with_output())
-        .await
-        .unwrap()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "sim-publisher: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let mut last = (got.lock().unwrap().len(), Instant::now());
-    while last.1.elapsed() < Duration::from_secs(2) && t0.elapsed() < Duration::from_secs(90) {
-        tokio::time::sleep(Duration::from_millis(200)).await;
-        let n = got.lock().unwrap().len();
-        if n != last.0 {
-            last = (n, Instant::now());
-        }
-    }
+    let by_stream = end_run(sim, &got, t0).await;
     let settled = statuses(&watcher).await;
-    let all = got.lock().unwrap().clone();
-    let mut by_stream: HashMap<String, Vec<Arrival>> = HashMap::new();
-    for a in all {
-        by_stream.entry(a.e.stream.clone()).or_default().push(a);
-    }
-    assert_eq!(by_stream.len(), STREAMS, "streams with estimates");
     let duplicates = check_streams(&by_stream);
     eprintln!("duplicates (marked by epoch): {duplicates}");
 
