@@ -164,6 +164,9 @@ pub struct ConfigFile {
     /// Estimator settings.
     #[serde(default)]
     pub estimator: EstimatorSettings,
+    /// ROS 2: JointState topics in, `/diagnostics` out ([`crate::ros2`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ros2: Option<crate::ros2::config::Ros2File>,
 }
 
 /// The config file's `fleet` section.
@@ -351,6 +354,8 @@ pub struct ServeConfig {
     pub baseline_dir: Option<PathBuf>,
     /// Fleet mode (None: the daemon owns every stream).
     pub fleet: Option<FleetConfig>,
+    /// ROS 2 topics in and out (None: none).
+    pub ros2: Option<crate::ros2::config::Ros2Config>,
     /// The Zenoh session's config.
     pub zenoh: zenoh::Config,
 }
@@ -383,6 +388,7 @@ impl ServeConfig {
             cpu_latency_us: None,
             baseline_dir: None,
             fleet: None,
+            ros2: None,
             zenoh,
         }
     }
@@ -478,6 +484,13 @@ impl ServeConfig {
                 fleet.recover_timeout = Duration::from_millis(v);
             }
             c.fleet = Some(fleet);
+        }
+        if let Some(r) = &file.ros2 {
+            let at = args
+                .config
+                .as_ref()
+                .map_or("config".to_string(), |p| p.display().to_string());
+            c.ros2 = Some(r.resolve(&c.model, &at)?);
         }
         c.validate(|field| {
             let flag_set = match field {

@@ -34,4 +34,5 @@ pub mod demo;
 pub mod eval;
 pub mod fleet_cli;
 pub mod report;
+pub mod ros2;
 pub mod service;

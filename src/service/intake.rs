@@ -33,11 +33,15 @@ pub enum Reason {
     TooLarge,
     /// The stream already has `max_queue` measurements waiting.
     QueueFull,
+    /// A ROS 2 payload that is not the CDR of its topic's message type.
+    NotCdr,
+    /// A ROS 2 JointState without the stream's joint.
+    MissingJoint,
 }
 
 impl Reason {
     /// Every reason, in the order status lists them.
-    pub const ALL: [Reason; 9] = [
+    pub const ALL: [Reason; 11] = [
         Reason::NotJson,
         Reason::MissingField,
         Reason::WrongType,
@@ -47,6 +51,8 @@ impl Reason {
         Reason::TimeOrder,
         Reason::TooLarge,
         Reason::QueueFull,
+        Reason::NotCdr,
+        Reason::MissingJoint,
     ];
 
     /// The reason's key in status JSON.
@@ -61,6 +67,8 @@ impl Reason {
             Reason::TimeOrder => "time_order",
             Reason::TooLarge => "too_large",
             Reason::QueueFull => "queue_full",
+            Reason::NotCdr => "not_cdr",
+            Reason::MissingJoint => "missing_joint",
         }
     }
 }

@@ -1,0 +1,233 @@
+//! An estimate as a `diagnostic_msgs/msg/DiagnosticStatus`, for rqt_robot_monitor,
+//! diagnostic_aggregator and Foxglove.
+//!
+//! Level: OK with no active fault, WARN for a model mismatch (the model does not explain the
+//! data, no parameter is named), ERROR for a parameter fault, STALE when the stream has had no
+//! estimate for a while. Every number is written as Rust writes an `f64` (the shortest text that
+//! reads back as the same number), so a value parsed from a key/value pair equals the estimate's
+//! JSON number exactly.
+
+use kfml_core::baseline::Baseline;
+use kfml_core::detect::FaultKind;
+use kfml_core::model::Model;
+use kfml_core::wire::{BaselineStatus, Estimate};
+
+use super::msgs::{DiagnosticStatus, KeyValue, Level};
+
+/// The status name of stream `stream`: `kfml/<stream>`.
+pub fn status_name(stream: &str) -> String {
+    format!("kfml/{stream}")
+}
+
+fn kv(key: impl Into<String>, value: impl Into<String>) -> KeyValue {
+    KeyValue {
+        key: key.into(),
+        value: value.into(),
+    }
+}
+
+fn num(v: f64) -> String {
+    format!("{v}")
+}
+
+fn baseline_name(b: BaselineStatus) -> &'static str {
+    match b {
+        BaselineStatus::Nominal => "nominal",
+        BaselineStatus::Learning => "learning",
+        BaselineStatus::Learnt => "learnt",
+        BaselineStatus::File => "file",
+    }
+}
+
+/// The level of `estimate`'s decision.
+pub fn level(estimate: &Estimate) -> Level {
+    match (estimate.fault.active, estimate.fault.kind) {
+        (false, _) => Level::Ok,
+        (true, Some(FaultKind::Mismatch)) => Level::Warn,
+        (true, _) => Level::Error,
+    }
+}
+
+/// The status of `estimate`'s stream. `reference` is the baseline the decision tests against,
+/// when it has one (its values are given beside the nominal ones).
+///
+/// Key/values, in order: `seq`, `t`; per parameter `<p>` (p̂), `<p>.std` (empty when not
+/// available), `<p>.nominal` and, with a baseline, `<p>.baseline`; `fault.kind` (`none`,
+/// `parameter` or `mismatch`), `fault.parameters` (comma-separated), with a fault
+/// `fault.since`, and when the change-point search gave it `onset`, `onset.earliest`,
+/// `onset.latest`; with the adequacy tests `adequate`, `adequacy.alpha`, `nis.p_value` and
+/// `whiteness.<output>.p_value`; `baseline` (nominal, learning, learnt or file); `input_held`.
+pub fn status(
+    estimate: &Estimate,
+    model: &Model,
+    reference: Option<&Baseline>,
+    hardware_id: &str,
+) -> DiagnosticStatus {
+    let f = &estimate.fault;
+    let level = level(estimate);
+    let message = match level {
+        Level::Error => format!("parameter fault: {}", f.parameters.join(", ")),
+        Level::Warn => "model mismatch: the model does not explain the data".to_string(),
+        _ if estimate.fit.is_none() => "warming up".to_string(),
+        _ if estimate.baseline == BaselineStatus::Learning => {
+            "learning the baseline (no fault is raised)".to_string()
+        }
+        _ => "no fault".to_string(),
+    };
+    let mut values = Vec::with_capacity(8 + 4 * model.parameters.len());
+    values.push(kv("seq", estimate.seq.to_string()));
+    values.push(kv("t", num(estimate.t)));
+    for (p, par) in estimate.parameters.iter().zip(&model.parameters) {
+        let (name, value) = p;
+        values.push(kv(name.as_str(), num(*value)));
+        let std = estimate.std.get(name).copied().flatten();
+        values.push(kv(format!("{name}.std"), std.map(num).unwrap_or_default()));
+        values.push(kv(format!("{name}.nominal"), num(par.nominal)));
+        if let Some(b) = reference.and_then(|b| b.parameters.get(name.as_str())) {
+            values.push(kv(format!("{name}.baseline"), num(b.reference)));
+        }
+    }
+    let kind = match (f.active, f.kind) {
+        (false, _) => "none",
+        (true, Some(FaultKind::Mismatch)) => "mismatch",
+        (true, _) => "parameter",
+    };
+    values.push(kv("fault.kind", kind));
+    values.push(kv("fault.parameters", f.parameters.join(",")));
+    if let Some(since) = f.since {
+        values.push(kv("fault.since", num(since)));
+    }
+    if let Some(onset) = f.onset {
+        values.push(kv("onset", num(onset)));
+    }
+    if let Some([lo, hi]) = f.onset_interval {
+        values.push(kv("onset.earliest", num(lo)));
+        values.push(kv("onset.latest", num(hi)));
+    }
+    if let Some(a) = &estimate.adequacy {
+        values.push(kv("adequate", a.adequate.to_string()));
+        values.push(kv("adequacy.alpha", num(a.alpha)));
+        values.push(kv("nis.p_value", num(a.nis.p_value)));
+        for (output, w) in &a.whiteness {
+            values.push(kv(format!("whiteness.{output}.p_value"), num(w.p_value)));
+        }
+    }
+    values.push(kv("baseline", baseline_name(estimate.baseline)));
+    values.push(kv("input_held", estimate.input_held.to_string()));
+    DiagnosticStatus {
+        level: level as u8,
+        name: status_name(&estimate.stream),
+        message,
+        hardware_id: hardware_id.to_string(),
+        values,
+    }
+}
+
+/// `last` marked STALE: the stream has had no estimate for `age_s` seconds.
+pub fn stale(last: &DiagnosticStatus, age_s: f64) -> DiagnosticStatus {
+    DiagnosticStatus {
+        level: Level::Stale as u8,
+        message: format!("no estimate for {age_s:.1} s (last: {})", last.message),
+        ..last.clone()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kfml_core::estimator::{Estimator, EstimatorConfig};
+    use std::sync::Arc;
+
+    fn model() -> Arc<Model> {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/models/robot-joint.json");
+        kfml_io::files::load_model(std::path::Path::new(path)).unwrap()
+    }
+
+    /// The estimates of the case-a run (θ 1 → 1.5 and σ 1 → 10 at t = 10 s).
+    fn estimates() -> Vec<Estimate> {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/case_a_seed1.data.csv");
+        let text = std::fs::read_to_string(path).unwrap();
+        let data = kfml_core::data::parse_csv(&text, &model(), path).unwrap();
+        let mut est = Estimator::new("robot-1", model(), EstimatorConfig::default());
+        (0..data.len())
+            .map(|k| est.step_data(&data, k, true).unwrap())
+            .collect()
+    }
+
+    fn value<'a>(s: &'a DiagnosticStatus, key: &str) -> Option<&'a str> {
+        s.values
+            .iter()
+            .find(|kv| kv.key == key)
+            .map(|kv| kv.value.as_str())
+    }
+
+    #[test]
+    fn a_parameter_fault_is_an_error_naming_the_parameters_with_the_estimates_numbers() {
+        let m = model();
+        let est = estimates();
+        let e = est.iter().find(|e| e.fault.active).expect("case a faults");
+        let s = status(e, &m, None, "arm-1");
+        assert_eq!(s.level, Level::Error as u8);
+        assert_eq!(s.name, "kfml/robot-1");
+        assert_eq!(s.hardware_id, "arm-1");
+        assert!(s.message.starts_with("parameter fault: "), "{}", s.message);
+        for p in &e.fault.parameters {
+            assert!(s.message.contains(p.as_str()));
+        }
+        assert_eq!(value(&s, "seq"), Some(e.seq.to_string().as_str()));
+        let theta: f64 = value(&s, "theta").unwrap().parse().unwrap();
+        assert_eq!(theta, *e.parameters.get("theta").unwrap());
+        let std: f64 = value(&s, "theta.std").unwrap().parse().unwrap();
+        assert_eq!(Some(std), *e.std.get("theta").unwrap());
+        assert_eq!(value(&s, "theta.nominal"), Some("1"));
+        assert_eq!(value(&s, "fault.kind"), Some("parameter"));
+        let a = e.adequacy.as_ref().unwrap();
+        let nis: f64 = value(&s, "nis.p_value").unwrap().parse().unwrap();
+        assert_eq!(nis, a.nis.p_value);
+        let w: f64 = value(&s, "whiteness.tacho.p_value")
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert_eq!(w, a.whiteness.get("tacho").unwrap().p_value);
+        if let Some(onset) = e.fault.onset {
+            let got: f64 = value(&s, "onset").unwrap().parse().unwrap();
+            assert_eq!(got, onset);
+        }
+    }
+
+    #[test]
+    fn before_the_change_the_status_is_ok_and_warming_up_says_so() {
+        let m = model();
+        let est = estimates();
+        let first = status(&est[0], &m, None, "");
+        assert_eq!(first.level, Level::Ok as u8);
+        assert_eq!(first.message, "warming up");
+        assert_eq!(value(&first, "theta.std"), Some(""));
+        let healthy = est
+            .iter()
+            .find(|e| e.fit.is_some() && e.t < 10.0 && !e.fault.active)
+            .unwrap();
+        let s = status(healthy, &m, None, "");
+        assert_eq!(s.level, Level::Ok as u8);
+        assert_eq!(s.message, "no fault");
+        assert_eq!(value(&s, "fault.kind"), Some("none"));
+        assert_eq!(value(&s, "fault.since"), None);
+        let old = stale(&s, 4.25);
+        assert_eq!(old.level, Level::Stale as u8);
+        assert_eq!(old.message, "no estimate for 4.2 s (last: no fault)");
+        assert_eq!(old.values, s.values);
+    }
+
+    #[test]
+    fn a_mismatch_is_a_warning_naming_no_parameter() {
+        let m = model();
+        let mut e = estimates().pop().unwrap();
+        e.fault.active = true;
+        e.fault.kind = Some(FaultKind::Mismatch);
+        e.fault.parameters.clear();
+        let s = status(&e, &m, None, "");
+        assert_eq!(s.level, Level::Warn as u8);
+        assert!(s.message.starts_with("model mismatch"));
+        assert_eq!(value(&s, "fault.parameters"), Some(""));
+    }
+}
