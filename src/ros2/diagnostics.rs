@@ -39,17 +39,96 @@ fn baseline_name(b: BaselineStatus) -> &'static str {
     }
 }
 
-/// The level of `estimate`'s decision.
-pub fn level(estimate: &Estimate) -> Level {
-    match (estimate.fault.active, estimate.fault.kind) {
-        (false, _) => Level::Ok,
-        (true, Some(FaultKind::Mismatch)) => Level::Warn,
-        (true, _) => Level::Error,
+/// What a status needs of an estimate, kept per stream between publications: refreshed in
+/// place from every estimate (no allocation once its vectors have their size), turned into text
+/// only when published.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Snapshot {
+    /// The stream id.
+    pub stream: String,
+    /// The estimate's `seq`.
+    pub seq: u64,
+    /// Its sample time.
+    pub t: f64,
+    /// p̂, in the model's order.
+    pub p: Vec<f64>,
+    /// Their standard errors.
+    pub std: Vec<Option<f64>>,
+    /// A fault is active.
+    pub active: bool,
+    /// Its kind.
+    pub kind: Option<FaultKind>,
+    /// The parameters named.
+    pub parameters: Vec<String>,
+    /// When it was raised.
+    pub since: Option<f64>,
+    /// The change point.
+    pub onset: Option<f64>,
+    /// The change point's interval.
+    pub onset_interval: Option<[f64; 2]>,
+    /// The adequacy tests: adequate, alpha, NIS p-value.
+    pub adequacy: Option<(bool, f64, f64)>,
+    /// The whiteness p-values, per output (with `adequacy`).
+    pub whiteness: Vec<f64>,
+    /// No window fit yet.
+    pub warming_up: bool,
+    /// What the decision tests against.
+    pub baseline: BaselineStatus,
+    /// The input was held.
+    pub input_held: bool,
+}
+
+impl Snapshot {
+    /// Takes `e`'s values.
+    pub fn update(&mut self, e: &Estimate) {
+        if self.stream != e.stream {
+            self.stream.clone_from(&e.stream);
+        }
+        self.seq = e.seq;
+        self.t = e.t;
+        self.p.clear();
+        self.p.extend(e.parameters.values().copied());
+        self.std.clear();
+        self.std.extend(e.std.values().copied());
+        let f = &e.fault;
+        self.active = f.active;
+        self.kind = f.kind;
+        if self.parameters != f.parameters {
+            self.parameters.clone_from(&f.parameters);
+        }
+        self.since = f.since;
+        self.onset = f.onset;
+        self.onset_interval = f.onset_interval;
+        self.whiteness.clear();
+        self.adequacy = e.adequacy.as_ref().map(|a| {
+            self.whiteness
+                .extend(a.whiteness.values().map(|w| w.p_value));
+            (a.adequate, a.alpha, a.nis.p_value)
+        });
+        self.warming_up = e.fit.is_none();
+        self.baseline = e.baseline;
+        self.input_held = e.input_held;
+    }
+
+    /// The snapshot of `e`.
+    pub fn of(e: &Estimate) -> Snapshot {
+        let mut s = Snapshot::default();
+        s.update(e);
+        s
+    }
+
+    /// The level of the decision.
+    pub fn level(&self) -> Level {
+        match (self.active, self.kind) {
+            (false, _) => Level::Ok,
+            (true, Some(FaultKind::Mismatch)) => Level::Warn,
+            (true, _) => Level::Error,
+        }
     }
 }
 
-/// The status of `estimate`'s stream. `reference` is the baseline the decision tests against,
-/// when it has one (its values are given beside the nominal ones).
+/// The status of a stream from its last estimate's snapshot `s`. `reference` is the baseline the
+/// decision tests against, when it has one (its values are given beside the nominal ones).
 ///
 /// Key/values, in order: `seq`, `t`; per parameter `<p>` (p̂), `<p>.std` (empty when not
 /// available), `<p>.nominal` and, with a baseline, `<p>.baseline`; `fault.kind` (`none`,
@@ -58,65 +137,64 @@ pub fn level(estimate: &Estimate) -> Level {
 /// `onset.latest`; with the adequacy tests `adequate`, `adequacy.alpha`, `nis.p_value` and
 /// `whiteness.<output>.p_value`; `baseline` (nominal, learning, learnt or file); `input_held`.
 pub fn status(
-    estimate: &Estimate,
+    s: &Snapshot,
     model: &Model,
     reference: Option<&Baseline>,
     hardware_id: &str,
 ) -> DiagnosticStatus {
-    let f = &estimate.fault;
-    let level = level(estimate);
+    let level = s.level();
     let message = match level {
-        Level::Error => format!("parameter fault: {}", f.parameters.join(", ")),
+        Level::Error => format!("parameter fault: {}", s.parameters.join(", ")),
         Level::Warn => "model mismatch: the model does not explain the data".to_string(),
-        _ if estimate.fit.is_none() => "warming up".to_string(),
-        _ if estimate.baseline == BaselineStatus::Learning => {
+        _ if s.warming_up => "warming up".to_string(),
+        _ if s.baseline == BaselineStatus::Learning => {
             "learning the baseline (no fault is raised)".to_string()
         }
         _ => "no fault".to_string(),
     };
-    let mut values = Vec::with_capacity(8 + 4 * model.parameters.len());
-    values.push(kv("seq", estimate.seq.to_string()));
-    values.push(kv("t", num(estimate.t)));
-    for (p, par) in estimate.parameters.iter().zip(&model.parameters) {
-        let (name, value) = p;
-        values.push(kv(name.as_str(), num(*value)));
-        let std = estimate.std.get(name).copied().flatten();
+    let mut values = Vec::with_capacity(12 + 4 * model.parameters.len());
+    values.push(kv("seq", s.seq.to_string()));
+    values.push(kv("t", num(s.t)));
+    for (i, par) in model.parameters.iter().enumerate() {
+        let name = &par.name;
+        values.push(kv(name.as_str(), s.p.get(i).map(|v| num(*v)).unwrap_or_default()));
+        let std = s.std.get(i).copied().flatten();
         values.push(kv(format!("{name}.std"), std.map(num).unwrap_or_default()));
         values.push(kv(format!("{name}.nominal"), num(par.nominal)));
         if let Some(b) = reference.and_then(|b| b.parameters.get(name.as_str())) {
             values.push(kv(format!("{name}.baseline"), num(b.reference)));
         }
     }
-    let kind = match (f.active, f.kind) {
-        (false, _) => "none",
-        (true, Some(FaultKind::Mismatch)) => "mismatch",
-        (true, _) => "parameter",
+    let kind = match level {
+        Level::Warn => "mismatch",
+        Level::Error => "parameter",
+        _ => "none",
     };
     values.push(kv("fault.kind", kind));
-    values.push(kv("fault.parameters", f.parameters.join(",")));
-    if let Some(since) = f.since {
+    values.push(kv("fault.parameters", s.parameters.join(",")));
+    if let Some(since) = s.since {
         values.push(kv("fault.since", num(since)));
     }
-    if let Some(onset) = f.onset {
+    if let Some(onset) = s.onset {
         values.push(kv("onset", num(onset)));
     }
-    if let Some([lo, hi]) = f.onset_interval {
+    if let Some([lo, hi]) = s.onset_interval {
         values.push(kv("onset.earliest", num(lo)));
         values.push(kv("onset.latest", num(hi)));
     }
-    if let Some(a) = &estimate.adequacy {
-        values.push(kv("adequate", a.adequate.to_string()));
-        values.push(kv("adequacy.alpha", num(a.alpha)));
-        values.push(kv("nis.p_value", num(a.nis.p_value)));
-        for (output, w) in &a.whiteness {
-            values.push(kv(format!("whiteness.{output}.p_value"), num(w.p_value)));
+    if let Some((adequate, alpha, nis)) = s.adequacy {
+        values.push(kv("adequate", adequate.to_string()));
+        values.push(kv("adequacy.alpha", num(alpha)));
+        values.push(kv("nis.p_value", num(nis)));
+        for (output, p) in model.outputs.iter().zip(&s.whiteness) {
+            values.push(kv(format!("whiteness.{output}.p_value"), num(*p)));
         }
     }
-    values.push(kv("baseline", baseline_name(estimate.baseline)));
-    values.push(kv("input_held", estimate.input_held.to_string()));
+    values.push(kv("baseline", baseline_name(s.baseline)));
+    values.push(kv("input_held", s.input_held.to_string()));
     DiagnosticStatus {
         level: level as u8,
-        name: status_name(&estimate.stream),
+        name: status_name(&s.stream),
         message,
         hardware_id: hardware_id.to_string(),
         values,
@@ -166,7 +244,7 @@ mod tests {
         let m = model();
         let est = estimates();
         let e = est.iter().find(|e| e.fault.active).expect("case a faults");
-        let s = status(e, &m, None, "arm-1");
+        let s = status(&Snapshot::of(e), &m, None, "arm-1");
         assert_eq!(s.level, Level::Error as u8);
         assert_eq!(s.name, "kfml/robot-1");
         assert_eq!(s.hardware_id, "arm-1");
@@ -199,7 +277,7 @@ mod tests {
     fn before_the_change_the_status_is_ok_and_warming_up_says_so() {
         let m = model();
         let est = estimates();
-        let first = status(&est[0], &m, None, "");
+        let first = status(&Snapshot::of(&est[0]), &m, None, "");
         assert_eq!(first.level, Level::Ok as u8);
         assert_eq!(first.message, "warming up");
         assert_eq!(value(&first, "theta.std"), Some(""));
@@ -207,7 +285,7 @@ mod tests {
             .iter()
             .find(|e| e.fit.is_some() && e.t < 10.0 && !e.fault.active)
             .unwrap();
-        let s = status(healthy, &m, None, "");
+        let s = status(&Snapshot::of(healthy), &m, None, "");
         assert_eq!(s.level, Level::Ok as u8);
         assert_eq!(s.message, "no fault");
         assert_eq!(value(&s, "fault.kind"), Some("none"));
@@ -225,7 +303,7 @@ mod tests {
         e.fault.active = true;
         e.fault.kind = Some(FaultKind::Mismatch);
         e.fault.parameters.clear();
-        let s = status(&e, &m, None, "");
+        let s = status(&Snapshot::of(&e), &m, None, "");
         assert_eq!(s.level, Level::Warn as u8);
         assert!(s.message.starts_with("model mismatch"));
         assert_eq!(value(&s, "fault.parameters"), Some(""));

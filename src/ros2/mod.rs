@@ -6,7 +6,8 @@
 //! - [`keys`]: topic → Zenoh key, per bridge;
 //! - [`config`]: the config file's `ros2` section;
 //! - [`joints`]: a JointState → one sample per mapped joint;
-//! - [`diagnostics`]: an estimate → a `DiagnosticStatus`.
+//! - [`diagnostics`]: an estimate → a `DiagnosticStatus`;
+//! - [`rmw`]: rmw_zenoh's liveliness tokens, gids and attachment.
 //!
 //! The daemon's side (the subscriber and the publisher thread) is in
 //! [`crate::service::ros2`].
@@ -16,4 +17,5 @@ pub mod diagnostics;
 pub mod joints;
 pub mod keys;
 pub mod msgs;
+pub mod rmw;
 pub mod types;

@@ -17,6 +17,7 @@ use crate::config::ServeConfig;
 
 use super::baselines::{serve_baselines, serve_relearn, BaselineStore};
 use super::digest::{DigestBuffer, DigestPublisher};
+use super::ros2::{self, DiagnosticsBoard, DiagnosticsPublisher};
 use super::fleet::{self, CheckpointStore, Membership};
 use super::pool::FitPool;
 use super::receiver::{FleetState, Kind, RateLimit, Receiver};
@@ -58,6 +59,10 @@ pub struct Daemon {
     pub(super) fleet: Option<FleetParts>,
     /// The digest's publisher (with [`Daemon::start`] and `digest_ms` > 0).
     pub(super) digest: Option<DigestPublisher>,
+    /// The ROS 2 diagnostics' publisher (with [`Daemon::start`] and a `ros2` section).
+    pub(super) diagnostics: Option<DiagnosticsPublisher>,
+    /// The ROS graph's liveliness tokens (rmw_zenoh keys), held while serving.
+    pub(super) ros_graph: Vec<zenoh::liveliness::LivelinessToken>,
 }
 
 /// What fleet mode declares: the token, the watch on the other tokens, the checkpoints.
@@ -101,9 +106,20 @@ impl Daemon {
         if let Some(d) = &digest {
             sink = sink.with_digest(d.buffer().clone());
         }
+        let diagnostics = config.ros2.as_ref().and_then(|r| {
+            let board = Arc::new(DiagnosticsBoard::new(&config, r.diagnostics.clone()?));
+            Some(DiagnosticsPublisher::start(session.clone(), r, board))
+        });
+        if let Some(d) = &diagnostics {
+            sink = sink.with_diagnostics(d.board().clone());
+        }
         let mut d = Daemon::start_with(config, session, Arc::new(sink)).await?;
         d.owns_session = true;
         d.digest = digest;
+        if let Some(p) = &diagnostics {
+            p.board().set_baselines(d.baselines.clone());
+        }
+        d.diagnostics = diagnostics;
         Ok(d)
     }
 
@@ -174,6 +190,28 @@ impl Daemon {
                 .with_context(|| format!("cannot subscribe to {key}"))?;
             subscribers.push(sub);
         }
+        let mut ros_graph = vec![];
+        if let Some(r) = &config.ros2 {
+            // Plain subscribers in fleet mode too: a ROS publisher keeps no cache to recover from.
+            for (i, t) in r.joint_states.iter().enumerate() {
+                let rx = receiver.clone();
+                let sub = session
+                    .declare_subscriber(t.key.clone())
+                    .callback(move |sample| {
+                        lock(&rx).handle_joint_state(i, &sample, Instant::now())
+                    })
+                    .await
+                    .map_err(anyhow::Error::from_boxed)
+                    .with_context(|| format!("cannot subscribe to {} ({})", t.key, t.topic))?;
+                info!(
+                    topic = %t.topic,
+                    joints = t.joints.len(),
+                    "sensor_msgs/msg/JointState from {}", t.key
+                );
+                subscribers.push(sub);
+            }
+            ros_graph = ros2::declare_graph(&session, r).await?;
+        }
         let status_key = Keys::new(prefix.as_str()).all("status");
         let daemon_key = Keys::new(prefix.as_str()).status();
         let mut queryables = Vec::new();
@@ -236,6 +274,8 @@ impl Daemon {
             wakeup,
             fleet,
             digest: None,
+            diagnostics: None,
+            ros_graph,
         })
     }
 
@@ -260,6 +300,8 @@ impl Daemon {
             wakeup: _wakeup,
             fleet,
             digest,
+            diagnostics,
+            ros_graph,
         } = self;
         let (fleet_token, fleet_subscribers, fleet_rest, checkpoint_task, link_watch) = match fleet
         {
@@ -350,6 +392,17 @@ impl Daemon {
             // The drained fits' estimates go out in a last digest.
             if let Err(e) = tokio::task::spawn_blocking(move || d.stop()).await {
                 warn!("putting the last digest: {e}");
+            }
+        }
+        if let Some(d) = diagnostics {
+            // And in a last diagnostics array.
+            if let Err(e) = tokio::task::spawn_blocking(move || d.stop()).await {
+                warn!("putting the last diagnostics: {e}");
+            }
+        }
+        for token in ros_graph {
+            if let Err(e) = token.undeclare().await {
+                warn!("withdrawing a ROS graph token: {e}");
             }
         }
         drop(fleet_rest);

@@ -51,6 +51,7 @@ pub mod pairing;
 mod pool;
 pub mod receiver;
 mod registry;
+pub mod ros2;
 pub mod sink;
 mod status;
 pub mod stream;

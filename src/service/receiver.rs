@@ -25,6 +25,7 @@ use super::fleet::{
     fetch_baseline, fetch_checkpoint, recover, CheckpointStore, Membership, Recovered, Ring,
 };
 use super::intake::{parse_input, parse_measurement, Reason, Rejection};
+use crate::ros2::msgs::{from_cdr, JointState};
 use super::pairing::{Pairing, Ready};
 use super::pool::FitPool;
 use super::registry::Registry;
@@ -174,6 +175,29 @@ pub(super) struct Receiver {
     pub(super) others: HashMap<String, Ring>,
 }
 
+/// A sample as it arrived: a JSON payload, or a ROS 2 message's part for one stream.
+pub(super) enum Incoming<'a> {
+    /// `<prefix>/<stream>/input` or `…/measurement`, unparsed.
+    Zenoh(&'a Sample),
+    /// One joint of a JointState, already decoded and checked.
+    Ros(Result<MeasurementSample, Rejection>),
+}
+
+impl Incoming<'_> {
+    /// The payload kept for a takeover's replay (a ROS sample as its JSON), None when too
+    /// large or rejected.
+    fn replay_payload(&self, max_payload: usize) -> Option<Vec<u8>> {
+        match self {
+            Incoming::Zenoh(s) => {
+                let p = s.payload();
+                (p.len() <= max_payload).then(|| p.to_bytes().into_owned())
+            }
+            Incoming::Ros(Ok(m)) => serde_json::to_vec(m).ok(),
+            Incoming::Ros(Err(_)) => None,
+        }
+    }
+}
+
 /// A parsed sample.
 pub(super) enum Parsed {
     Input(InputSample),
@@ -227,6 +251,55 @@ impl Receiver {
                 return;
             }
         };
+        self.handle_in(id, kind, Incoming::Zenoh(sample), key, now);
+    }
+
+    /// A JointState on the `topic`-th `ros2.joint_states` topic: one measurement (with its
+    /// input) for each mapped joint, each accepted or rejected as a JSON sample would be.
+    pub(super) fn handle_joint_state(&mut self, topic: usize, sample: &Sample, now: Instant) {
+        if self.closed {
+            return;
+        }
+        let config = self.config.clone();
+        let Some(t) = config.ros2.as_ref().and_then(|r| r.joint_states.get(topic)) else {
+            return;
+        };
+        let payload = sample.payload();
+        let msg = if payload.len() > config.max_payload_bytes {
+            Err(Rejection::new(
+                Reason::TooLarge,
+                format!(
+                    "{} bytes (at most {})",
+                    payload.len(),
+                    config.max_payload_bytes
+                ),
+            ))
+        } else {
+            from_cdr::<JointState>(&payload.to_bytes()).map_err(|e| {
+                Rejection::new(
+                    Reason::NotCdr,
+                    format!("{}: not a sensor_msgs/msg/JointState: {e}", t.topic),
+                )
+            })
+        };
+        match msg {
+            Ok(m) => {
+                for (stream, r) in crate::ros2::joints::samples(t, &m) {
+                    self.handle_in(stream, Kind::Measurement, Incoming::Ros(r), &t.key, now);
+                }
+            }
+            Err(rej) => {
+                for (_, stream) in &t.joints {
+                    let r = Err(rej.clone());
+                    self.handle_in(stream, Kind::Measurement, Incoming::Ros(r), &t.key, now);
+                }
+            }
+        }
+    }
+
+    /// A sample of stream `id` (from `key`): kept unparsed for another daemon's stream, else
+    /// parsed, checked, paired and queued, or counted as rejected.
+    fn handle_in(&mut self, id: &str, kind: Kind, sample: Incoming<'_>, key: &str, now: Instant) {
         if let Some(f) = &self.fleet {
             if !f.membership.owns(id) {
                 // Another daemon's stream: dropped unparsed (its owner estimates it). Its last
@@ -236,10 +309,9 @@ impl Receiver {
                     .not_owned
                     .fetch_add(1, Ordering::Relaxed);
                 let cap = self.replay_len();
-                let payload = sample.payload();
-                if payload.len() > self.config.max_payload_bytes {
+                let Some(payload) = sample.replay_payload(self.config.max_payload_bytes) else {
                     return;
-                }
+                };
                 if !self.others.contains_key(id) {
                     if self.others.len() >= self.config.max_streams {
                         return;
@@ -248,11 +320,7 @@ impl Receiver {
                     self.others.insert(id.to_string(), Ring::default());
                 }
                 let ring = self.others.get_mut(id).expect("just made");
-                ring.push(
-                    kind == Kind::Measurement,
-                    payload.to_bytes().into_owned(),
-                    cap,
-                );
+                ring.push(kind == Kind::Measurement, payload, cap);
                 return;
             }
         }
@@ -265,7 +333,7 @@ impl Receiver {
             }
         }
         if self.streams[id].recovering.is_some() {
-            match self.parse(kind, sample) {
+            match self.parse_incoming(kind, sample) {
                 Ok(p) => self
                     .streams
                     .get_mut(id)
@@ -276,7 +344,7 @@ impl Receiver {
             }
             return;
         }
-        let result = self.parse(kind, sample).and_then(|p| {
+        let result = self.parse_incoming(kind, sample).and_then(|p| {
             if self.jumps_back(id, &p) {
                 self.restart(id, p.t(), now);
             }
@@ -291,6 +359,13 @@ impl Receiver {
             return;
         }
         self.release(id, now, false);
+    }
+
+    fn parse_incoming(&self, kind: Kind, sample: Incoming<'_>) -> Result<Parsed, Rejection> {
+        match sample {
+            Incoming::Zenoh(s) => self.parse(kind, s),
+            Incoming::Ros(r) => r.map(Parsed::Measurement),
+        }
     }
 
     /// Starts the takeover of stream `id` (new here, and ours): fetches its checkpoint and

@@ -17,6 +17,7 @@ use kfml_core::sink::OutputSink;
 use kfml_core::wire::{Checkpoint, Estimate, FaultEvent};
 
 use super::digest::DigestBuffer;
+use super::ros2::DiagnosticsBoard;
 
 /// Opens the outputs of a stream (called once per stream, from a worker thread).
 pub trait Sink: Send + Sync + 'static {
@@ -33,7 +34,7 @@ impl<T: OutputSink<Error = anyhow::Error> + Send> StreamSink for T {}
 /// Publishes on `<prefix>/<stream>/estimate`, `<prefix>/<stream>/fault`, when a baseline
 /// is learnt `<prefix>/<stream>/baseline`, and in fleet mode `<prefix>/<stream>/checkpoint`; JSON,
 /// `CongestionControl::Block`. With a [`DigestBuffer`], every estimate also goes into the
-/// daemon's digest.
+/// daemon's digest; with a [`DiagnosticsBoard`], onto the ROS 2 diagnostics.
 ///
 /// Through `Session::put`, not declared publishers: a declared publisher declares its key
 /// expression, i.e. adds an entry to Zenoh's routing tables, and every sample that arrives on
@@ -45,6 +46,7 @@ pub struct ZenohSink {
     session: zenoh::Session,
     prefix: String,
     digest: Option<Arc<DigestBuffer>>,
+    diagnostics: Option<Arc<DiagnosticsBoard>>,
 }
 
 impl ZenohSink {
@@ -54,7 +56,14 @@ impl ZenohSink {
             session,
             prefix: prefix.to_string(),
             digest: None,
+            diagnostics: None,
         }
+    }
+
+    /// Also keeps every stream's latest estimate on `board`, for `/diagnostics`.
+    pub fn with_diagnostics(mut self, board: Arc<DiagnosticsBoard>) -> ZenohSink {
+        self.diagnostics = Some(board);
+        self
     }
 
     /// Also gathers every estimate into `digest`.
@@ -81,6 +90,7 @@ impl Sink for ZenohSink {
             checkpoint: self.key(stream, "checkpoint")?,
             estimate_len: 0,
             digest: self.digest.clone(),
+            diagnostics: self.diagnostics.clone(),
         }))
     }
 }
@@ -95,6 +105,7 @@ struct ZenohStreamSink {
     /// size at once (≈ 3.5 kB with the smoothed window; grown by doubling it was copied 6 times).
     estimate_len: usize,
     digest: Option<Arc<DigestBuffer>>,
+    diagnostics: Option<Arc<DiagnosticsBoard>>,
 }
 
 impl ZenohStreamSink {
@@ -121,6 +132,9 @@ impl OutputSink for ZenohStreamSink {
         if let Some(d) = &self.digest {
             d.push(&estimate.stream, estimate);
         }
+        if let Some(d) = &self.diagnostics {
+            d.update(estimate);
+        }
         Ok(())
     }
 
@@ -129,6 +143,9 @@ impl OutputSink for ZenohStreamSink {
         self.put(&self.fault, json)?;
         if let Some(d) = &self.digest {
             d.fault_changed();
+        }
+        if let Some(d) = &self.diagnostics {
+            d.fault_changed(&event.stream);
         }
         Ok(())
     }
