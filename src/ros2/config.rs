@@ -188,9 +188,7 @@ pub fn validate_topic(topic: &str) -> Result<(), String> {
             ));
         }
         if token.starts_with(|c: char| c.is_ascii_digit()) {
-            return Err(format!(
-                "topic {topic:?}: a name part starts with a digit"
-            ));
+            return Err(format!("topic {topic:?}: a name part starts with a digit"));
         }
     }
     Ok(())
@@ -314,7 +312,10 @@ mod tests {
     use super::*;
 
     fn model() -> Model {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/models/robot-joint.json");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/models/robot-joint.json"
+        );
         kfml_io::files::load_model(std::path::Path::new(path))
             .unwrap()
             .as_ref()
@@ -390,7 +391,10 @@ mod tests {
         let e = err(joint_topic(), &|v| {
             v["outputs"].as_object_mut().unwrap().remove("tacho");
         });
-        assert!(e.contains("ros2.joint_states[0].outputs") && e.contains("\"tacho\""), "{e}");
+        assert!(
+            e.contains("ros2.joint_states[0].outputs") && e.contains("\"tacho\""),
+            "{e}"
+        );
         let e = err(joint_topic(), &|v| {
             v["outputs"]["speed"] = serde_json::json!({"field": "velocity"})
         });
@@ -399,7 +403,9 @@ mod tests {
             v["inputs"]["i_c"]["scale"] = serde_json::json!(0.0)
         });
         assert!(e.contains("inputs.i_c.scale"), "{e}");
-        let e = err(joint_topic(), &|v| v["topic"] = serde_json::json!("joint_states"));
+        let e = err(joint_topic(), &|v| {
+            v["topic"] = serde_json::json!("joint_states")
+        });
         assert!(e.contains("must start with '/'"), "{e}");
         let e = err(joint_topic(), &|v| {
             v["joints"]["wrist"] = serde_json::json!("robot-1")
@@ -411,7 +417,10 @@ mod tests {
         assert!(e.contains("joints.wrist: stream id"), "{e}");
         let bad: Result<Ros2File, _> =
             serde_json::from_value(serde_json::json!({"joint_states": [], "domain": 3}));
-        assert!(bad.unwrap_err().to_string().contains("unknown field `domain`"));
+        assert!(bad
+            .unwrap_err()
+            .to_string()
+            .contains("unknown field `domain`"));
         let e = format!(
             "{:#}",
             file(serde_json::json!({"domain_id": 300, "joint_states": [joint_topic()]}))

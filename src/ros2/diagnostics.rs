@@ -144,6 +144,9 @@ pub fn status(
 ) -> DiagnosticStatus {
     let level = s.level();
     let message = match level {
+        Level::Error if s.parameters.is_empty() => {
+            "parameter fault: no parameter named yet".to_string()
+        }
         Level::Error => format!("parameter fault: {}", s.parameters.join(", ")),
         Level::Warn => "model mismatch: the model does not explain the data".to_string(),
         _ if s.warming_up => "warming up".to_string(),
@@ -157,7 +160,10 @@ pub fn status(
     values.push(kv("t", num(s.t)));
     for (i, par) in model.parameters.iter().enumerate() {
         let name = &par.name;
-        values.push(kv(name.as_str(), s.p.get(i).map(|v| num(*v)).unwrap_or_default()));
+        values.push(kv(
+            name.as_str(),
+            s.p.get(i).map(|v| num(*v)).unwrap_or_default(),
+        ));
         let std = s.std.get(i).copied().flatten();
         values.push(kv(format!("{name}.std"), std.map(num).unwrap_or_default()));
         values.push(kv(format!("{name}.nominal"), num(par.nominal)));
@@ -217,13 +223,19 @@ mod tests {
     use std::sync::Arc;
 
     fn model() -> Arc<Model> {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/models/robot-joint.json");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/models/robot-joint.json"
+        );
         kfml_io::files::load_model(std::path::Path::new(path)).unwrap()
     }
 
     /// The estimates of the case-a run (θ 1 → 1.5 and σ 1 → 10 at t = 10 s).
     fn estimates() -> Vec<Estimate> {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/case_a_seed1.data.csv");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/case_a_seed1.data.csv"
+        );
         let text = std::fs::read_to_string(path).unwrap();
         let data = kfml_core::data::parse_csv(&text, &model(), path).unwrap();
         let mut est = Estimator::new("robot-1", model(), EstimatorConfig::default());

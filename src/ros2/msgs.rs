@@ -20,7 +20,7 @@ pub struct Time {
 impl Time {
     /// The time in seconds.
     pub fn seconds(self) -> f64 {
-        f64::from(self.sec) + f64::from(self.nanosec) * 1e-9
+        f64::from(self.sec) + f64::from(self.nanosec) / 1e9
     }
 
     /// The time of `t` seconds, rounded to the nanosecond; None when out of `int32` seconds.
@@ -242,7 +242,11 @@ mod tests {
         let msg: T = serde_json::from_value(v["message"].clone()).unwrap();
         let want = hex(v["cdr"].as_str().unwrap());
         assert_eq!(to_cdr(&msg).unwrap(), want, "{name}: encoded bytes");
-        assert_eq!(from_cdr::<T>(&want).unwrap(), msg, "{name}: decoded message");
+        assert_eq!(
+            from_cdr::<T>(&want).unwrap(),
+            msg,
+            "{name}: decoded message"
+        );
         1
     }
 
@@ -250,7 +254,10 @@ mod tests {
     /// DDS's CDR) and the rosbags package encode it, byte for byte the same.
     #[test]
     fn payloads_are_byte_exact_with_rclpy_and_rosbags() {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/ros2/cdr-vectors.json");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/ros2/cdr-vectors.json"
+        );
         let vectors: Vec<serde_json::Value> =
             serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
         let mut n = [0; 2];

@@ -100,7 +100,9 @@ pub fn gid(token: &str) -> [u8; 16] {
 /// The attachment of every sample: sequence number (from 1, +1 per put), source time (ns since
 /// the Unix epoch) and gid, as zenoh-ext serialises `(i64, i64, [u8; 16])` — 33 bytes.
 pub fn attachment(seq: i64, source_time_ns: i64, gid: &[u8; 16]) -> Vec<u8> {
-    zenoh_ext::z_serialize(&(seq, source_time_ns, *gid)).to_bytes().into_owned()
+    zenoh_ext::z_serialize(&(seq, source_time_ns, *gid))
+        .to_bytes()
+        .into_owned()
 }
 
 #[cfg(test)]

@@ -111,7 +111,11 @@ pub const DIAGNOSTIC_ARRAY: TypeDescription = TypeDescription {
     name: "diagnostic_msgs/msg/DiagnosticArray",
     fields: &[
         nested("header", NESTED, HEADER.name),
-        nested("status", NESTED + UNBOUNDED_SEQUENCE, DIAGNOSTIC_STATUS.name),
+        nested(
+            "status",
+            NESTED + UNBOUNDED_SEQUENCE,
+            DIAGNOSTIC_STATUS.name,
+        ),
     ],
 };
 
@@ -257,7 +261,11 @@ mod tests {
 
     #[test]
     fn referenced_types_are_sorted_and_each_once() {
-        let names: Vec<&str> = DIAGNOSTIC_ARRAY.referenced().iter().map(|t| t.name).collect();
+        let names: Vec<&str> = DIAGNOSTIC_ARRAY
+            .referenced()
+            .iter()
+            .map(|t| t.name)
+            .collect();
         assert_eq!(
             names,
             [
@@ -273,7 +281,10 @@ mod tests {
     /// copied by `scripts/ros2-vectors.py`.
     #[test]
     fn hashes_and_fields_are_the_ones_ros_ships() {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/ros2/type-hashes.json");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/ros2/type-hashes.json"
+        );
         let shipped: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
         for t in ALL {

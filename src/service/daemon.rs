@@ -17,12 +17,12 @@ use crate::config::ServeConfig;
 
 use super::baselines::{serve_baselines, serve_relearn, BaselineStore};
 use super::digest::{DigestBuffer, DigestPublisher};
-use super::ros2::{self, DiagnosticsBoard, DiagnosticsPublisher};
 use super::fleet::{self, CheckpointStore, Membership};
 use super::pool::FitPool;
 use super::receiver::{FleetState, Kind, RateLimit, Receiver};
 use super::registry::FleetCounters;
 use super::registry::Registry;
+use super::ros2::{self, DiagnosticsBoard, DiagnosticsPublisher};
 use super::sink::{Sink, ZenohSink};
 use super::status::{serve_daemon_status, serve_status, DaemonInfo};
 use super::stream::{lock, Totals};

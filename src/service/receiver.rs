@@ -25,12 +25,12 @@ use super::fleet::{
     fetch_baseline, fetch_checkpoint, recover, CheckpointStore, Membership, Recovered, Ring,
 };
 use super::intake::{parse_input, parse_measurement, Reason, Rejection};
-use crate::ros2::msgs::{from_cdr, JointState};
 use super::pairing::{Pairing, Ready};
 use super::pool::FitPool;
 use super::registry::Registry;
 use super::stream::{lock, Job, StreamShared};
 use super::Report;
+use crate::ros2::msgs::{from_cdr, JointState};
 
 /// Distinct refused stream ids remembered, as 64-bit hashes (≈ 2.4 MB at most); beyond,
 /// `refused_streams` stops growing while `refused_samples` still counts.

@@ -173,7 +173,10 @@ impl DiagnosticsBoard {
                 .retain(|_, e| now.duration_since(e.updated) <= limit);
         }
         let mut ids: Vec<&String> = match only {
-            Some(ids) => ids.iter().filter(|id| b.streams.contains_key(*id)).collect(),
+            Some(ids) => ids
+                .iter()
+                .filter(|id| b.streams.contains_key(*id))
+                .collect(),
             None => b.streams.keys().collect(),
         };
         ids.sort();
@@ -183,7 +186,12 @@ impl DiagnosticsBoard {
                 let e = &b.streams[id];
                 let learnt = baselines.and_then(|s| s.get(id));
                 let reference = learnt.as_deref().or(self.file_reference.as_deref());
-                let s = status(&e.snapshot, &self.model, reference, &self.config.hardware_id);
+                let s = status(
+                    &e.snapshot,
+                    &self.model,
+                    reference,
+                    &self.config.hardware_id,
+                );
                 let age = now.duration_since(e.updated);
                 if age > self.config.stale_after {
                     stale(&s, age.as_secs_f64())

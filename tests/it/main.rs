@@ -18,6 +18,7 @@ mod serve_baseline;
 mod serve_floods;
 mod serve_numerical_faults;
 mod serve_restarts;
+mod serve_ros2;
 mod serve_shutdown;
 mod serve_sim;
 mod ux;
