@@ -562,6 +562,18 @@ mod tests {
     }
 
     #[test]
+    fn shipped_ros2_config_maps_joint1_to_arm_1() {
+        let c = ServeConfig::from_args(&args(&["-c", &repo("config/kfml-ros2.json")])).unwrap();
+        let r = c.ros2.expect("a ros2 section");
+        assert_eq!(r.keys, crate::ros2::keys::KeyFormat::Ros2dds);
+        let t = &r.joint_states[0];
+        assert_eq!(t.key, "joint_states");
+        assert_eq!(t.joints, [("joint1".to_string(), "arm-1".to_string())]);
+        assert_eq!(t.outputs[1].scale, 260.6);
+        assert_eq!(r.diagnostics.unwrap().key, "diagnostics");
+    }
+
+    #[test]
     fn shipped_config_loads_with_its_model() {
         let c = ServeConfig::from_args(&args(&["-c", &repo("config/kfml.json")])).unwrap();
         assert_eq!(c.model.name, "robot-joint");

@@ -364,6 +364,11 @@ impl DaemonProc {
 
     /// As [`DaemonProc::spawn_with`], the command run by `wrapper` (e.g. `ip netns exec NS`).
     pub fn spawn_in(wrapper: &[&str], port: u16, args: &[&str]) -> DaemonProc {
+        DaemonProc::spawn_config(wrapper, &repo("config/kfml.json"), port, args)
+    }
+
+    /// As [`DaemonProc::spawn_in`], with the config file `config`.
+    pub fn spawn_config(wrapper: &[&str], config: &Path, port: u16, args: &[&str]) -> DaemonProc {
         let mut cmd = match wrapper.split_first() {
             Some((first, rest)) => {
                 let mut c = Command::new(first);
@@ -375,7 +380,7 @@ impl DaemonProc {
         let mut child = cmd
             .arg("serve")
             .arg("-c")
-            .arg(repo("config/kfml.json"))
+            .arg(config)
             .arg("--no-multicast-scouting")
             .args(args)
             .env("RUST_LOG", "info")

@@ -12,6 +12,7 @@ mod fit_cli;
 mod intake_props;
 mod numerical_faults;
 mod python_client;
+mod ros2_real;
 mod serve_auth;
 mod serve_bad_samples;
 mod serve_baseline;
