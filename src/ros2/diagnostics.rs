@@ -309,6 +309,18 @@ mod tests {
     }
 
     #[test]
+    fn a_snapshot_refreshed_in_place_equals_a_fresh_one_at_every_estimate() {
+        let mut s = Snapshot::default();
+        let mut faults = 0;
+        for e in estimates() {
+            s.update(&e);
+            assert_eq!(s, Snapshot::of(&e), "seq {}", e.seq);
+            faults += usize::from(s.active);
+        }
+        assert!(faults > 100, "the run's fault is seen: {faults}");
+    }
+
+    #[test]
     fn a_mismatch_is_a_warning_naming_no_parameter() {
         let m = model();
         let mut e = estimates().pop().unwrap();

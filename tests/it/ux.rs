@@ -304,6 +304,33 @@ fn readme_config_reference_matches_the_config_struct() {
         &mut want,
     );
     assert!(want.contains("estimator.window") && want.contains("model"));
+    // The `ros2` section, every optional field set: one row per field, `joint_states[]` for the
+    // fields of each topic.
+    let ros2: kfml::ros2::config::Ros2File = serde_json::from_value(serde_json::json!({
+        "keys": "ros2dds", "domain_id": 0,
+        "joint_states": [{"topic": "/j", "key": "j", "joints": {}, "outputs": {}, "inputs": {}}],
+        "diagnostics": {"enabled": true, "topic": "/d", "key": "d", "period_ms": 1,
+                        "stale_after_ms": 1, "hardware_id": ""}
+    }))
+    .unwrap();
+    let ros2 = serde_json::to_value(ros2).unwrap();
+    for (k, v) in ros2.as_object().unwrap() {
+        match k.as_str() {
+            "joint_states" => {
+                for f in v[0].as_object().unwrap().keys() {
+                    want.insert(format!("ros2.joint_states[].{f}"));
+                }
+            }
+            "diagnostics" => {
+                for f in v.as_object().unwrap().keys() {
+                    want.insert(format!("ros2.diagnostics.{f}"));
+                }
+            }
+            _ => {
+                want.insert(format!("ros2.{k}"));
+            }
+        }
+    }
     let readme = std::fs::read_to_string(repo("README.md")).unwrap();
     let section = readme
         .split("\n## ")
