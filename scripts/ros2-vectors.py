@@ -271,6 +271,15 @@ DIAGNOSTIC_ARRAYS = [
         ],
     },
     {
+        # The body ends 2 bytes past a multiple of 4: rclpy and rosbags add no final padding.
+        "name": "body_not_a_multiple_of_4",
+        "header": {"sec": 0, "nanosec": 0, "frame_id": ""},
+        "status": [
+            {"level": 0, "name": "a", "message": "", "hardware_id": "",
+             "values": [{"key": "k", "value": "v"}]}
+        ],
+    },
+    {
         "name": "stale_status",
         "header": {"sec": 0, "nanosec": 0, "frame_id": "x"},
         "status": [

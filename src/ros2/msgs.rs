@@ -137,19 +137,14 @@ const MAX_TRAILING: usize = 8;
 const CDR_BE: [u8; 2] = [0x00, 0x00];
 const CDR_LE: [u8; 2] = [0x00, 0x01];
 
-/// `msg` as a ROS 2 payload: the little-endian CDR encapsulation header, then the body.
-///
-/// Like Fast DDS (and so rclpy's `serialize_message`), the body is padded with zeros to a
-/// multiple of 4 bytes and the pad length is put in the low bits of the header's options
-/// (XTypes 1.3 §7.6.3.1.2); readers ignore both.
+/// `msg` as a ROS 2 payload: the little-endian CDR encapsulation header (options 0), then the
+/// body, with no final padding — as rclpy's `serialize_message`, rmw_zenoh and rosbags write it
+/// (a DDS writer pads the body to 4 bytes on the wire; readers ignore either).
 pub fn to_cdr<T: Serialize>(msg: &T) -> Result<Vec<u8>, CdrError> {
     let mut out = Vec::with_capacity(256);
     out.extend_from_slice(&CDR_LE);
     out.extend_from_slice(&[0, 0]);
     cdr_encoding::to_writer::<T, LittleEndian, _>(&mut out, msg)?;
-    let pad = (4 - out.len() % 4) % 4;
-    out.resize(out.len() + pad, 0);
-    out[3] = pad as u8;
     Ok(out)
 }
 
