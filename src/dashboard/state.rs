@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use kfml_core::detect::FaultKind;
 use kfml_core::model::Model;
-use kfml_core::wire::{BaselineStatus, Digest, FaultEvent, InputSample, MeasurementSample};
+use kfml_core::wire::{Digest, FaultEvent, InputSample, MeasurementSample};
 
 /// Points kept at full rate per stream (60 s at 10 Hz).
 pub const RECENT_POINTS: usize = 600;
@@ -174,16 +174,6 @@ struct Update<'a> {
     /// NIS, then whiteness per output (empty without adequacy).
     pv: &'a [f64],
     baseline: &'a str,
-}
-
-/// A baseline status as the estimate writes it (`nominal` for the absent field).
-fn baseline_name(b: BaselineStatus) -> &'static str {
-    match b {
-        BaselineStatus::Nominal => "nominal",
-        BaselineStatus::Learning => "learning",
-        BaselineStatus::Learnt => "learnt",
-        BaselineStatus::File => "file",
-    }
 }
 
 /// The fault state of a row: `none`, `parameter` or `mismatch`.
@@ -719,7 +709,7 @@ impl Fleet {
                         adequate: pt.adequate,
                         alpha: pt.adequate.and(d.alpha),
                         pv: pt.pv.as_deref().unwrap_or(&[]),
-                        baseline: baseline_name(pt.baseline),
+                        baseline: pt.baseline.name(),
                     },
                     w,
                 );

@@ -30,15 +30,6 @@ fn num(v: f64) -> String {
     format!("{v}")
 }
 
-fn baseline_name(b: BaselineStatus) -> &'static str {
-    match b {
-        BaselineStatus::Nominal => "nominal",
-        BaselineStatus::Learning => "learning",
-        BaselineStatus::Learnt => "learnt",
-        BaselineStatus::File => "file",
-    }
-}
-
 /// What a status needs of an estimate, kept per stream between publications: refreshed in
 /// place from every estimate (no allocation once its vectors have their size), turned into text
 /// only when published.
@@ -196,7 +187,7 @@ pub fn status(
             values.push(kv(format!("whiteness.{output}.p_value"), num(*p)));
         }
     }
-    values.push(kv("baseline", baseline_name(s.baseline)));
+    values.push(kv("baseline", s.baseline.name()));
     values.push(kv("input_held", s.input_held.to_string()));
     DiagnosticStatus {
         level: level as u8,

@@ -80,6 +80,20 @@ pub fn shipped_estimator_config() -> EstimatorConfig {
         .apply(EstimatorConfig::default())
 }
 
+/// The text a child writes on `pipe`, gathered by a thread as it comes.
+pub fn gather_text(pipe: impl std::io::Read + Send + 'static) -> Arc<Mutex<String>> {
+    let text = Arc::new(Mutex::new(String::new()));
+    let sink = text.clone();
+    std::thread::spawn(move || {
+        for line in BufReader::new(pipe).lines().map_while(Result::ok) {
+            let mut s = sink.lock().unwrap();
+            s.push_str(&line);
+            s.push('\n');
+        }
+    });
+    text
+}
+
 /// A `kfml serve` child process; killed on drop if still running.
 pub struct DaemonProc {
     /// The child.
@@ -388,16 +402,7 @@ impl DaemonProc {
             .stderr(Stdio::piped())
             .spawn()
             .expect("spawn kfml serve");
-        let stderr = Arc::new(Mutex::new(String::new()));
-        let pipe = child.stderr.take().expect("stderr piped");
-        let sink = stderr.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(pipe).lines().map_while(Result::ok) {
-                let mut s = sink.lock().unwrap();
-                s.push_str(&line);
-                s.push('\n');
-            }
-        });
+        let stderr = gather_text(child.stderr.take().expect("stderr piped"));
         DaemonProc {
             child,
             port,

@@ -61,22 +61,14 @@ impl Node {
             .spawn()
             .expect("spawn a ROS node");
         let lines: Arc<Mutex<Vec<Value>>> = Arc::default();
-        let stderr: Arc<Mutex<String>> = Arc::default();
-        let (out, err) = (child.stdout.take().unwrap(), child.stderr.take().unwrap());
+        let stderr = gather_text(child.stderr.take().unwrap());
+        let out = child.stdout.take().unwrap();
         let sink = lines.clone();
         std::thread::spawn(move || {
             for line in BufReader::new(out).lines().map_while(Result::ok) {
                 if let Ok(v) = serde_json::from_str(&line) {
                     sink.lock().unwrap().push(v);
                 }
-            }
-        });
-        let sink = stderr.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(err).lines().map_while(Result::ok) {
-                let mut s = sink.lock().unwrap();
-                s.push_str(&line);
-                s.push('\n');
             }
         });
         Node {

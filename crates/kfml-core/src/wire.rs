@@ -190,6 +190,16 @@ impl BaselineStatus {
     pub fn is_nominal(&self) -> bool {
         *self == BaselineStatus::Nominal
     }
+
+    /// Its name as the estimate writes it (`nominal` for the absent field).
+    pub fn name(self) -> &'static str {
+        match self {
+            BaselineStatus::Nominal => "nominal",
+            BaselineStatus::Learning => "learning",
+            BaselineStatus::Learnt => "learnt",
+            BaselineStatus::File => "file",
+        }
+    }
 }
 
 /// The fault part of an estimate.
