@@ -51,6 +51,18 @@ impl JointField {
     }
 }
 
+/// Where a JointState's sample time comes from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SampleTime {
+    /// The message's `header.stamp` (the time the driver read the joints).
+    #[default]
+    Header,
+    /// The daemon's wall clock when the message arrived, for drivers that leave the stamp at 0
+    /// (the transport's delay and jitter then enter the model's time base).
+    Received,
+}
+
 /// A model input or output fed from a JointState field: `value = scale × field[i]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -82,6 +94,9 @@ pub struct JointTopicFile {
     /// Model input name → the field that carries it.
     #[serde(default)]
     pub inputs: BTreeMap<String, FieldMap>,
+    /// Where the sample time comes from (default `header`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time: Option<SampleTime>,
 }
 
 /// The `/diagnostics` output, as written.
@@ -140,6 +155,8 @@ pub struct JointTopic {
     pub outputs: Vec<FieldMap>,
     /// The field of each model input, in the model's order.
     pub inputs: Vec<FieldMap>,
+    /// Where the sample time comes from.
+    pub time: SampleTime,
 }
 
 /// The `/diagnostics` output, resolved.
@@ -269,6 +286,7 @@ impl Ros2File {
                     .collect(),
                 outputs,
                 inputs,
+                time: t.time.unwrap_or_default(),
             });
         }
         let d = &self.diagnostics;

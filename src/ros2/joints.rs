@@ -2,18 +2,23 @@
 
 use kfml_core::wire::MeasurementSample;
 
-use super::config::{FieldMap, JointTopic};
+use super::config::{FieldMap, JointTopic, SampleTime};
 use super::msgs::JointState;
 use crate::service::intake::{Reason, Rejection};
 
-/// The sample of each of `topic`'s joints in `msg`, in `topic.joints`' order: the header stamp
-/// is `t`, the mapped fields scaled are `y` and `u`. A joint missing from the message, a field
-/// array too short for it, or a non-finite value is that joint's rejection.
+/// The sample of each of `topic`'s joints in `msg`, in `topic.joints`' order: `t` the header
+/// stamp (or `received`, the arrival time, with [`SampleTime::Received`]), the mapped fields
+/// scaled are `y` and `u`. A joint missing from the message, a field array too short for it, or
+/// a non-finite value is that joint's rejection.
 pub fn samples<'t>(
     topic: &'t JointTopic,
     msg: &JointState,
+    received: impl FnOnce() -> f64,
 ) -> Vec<(&'t str, Result<MeasurementSample, Rejection>)> {
-    let t = msg.header.stamp.seconds();
+    let t = match topic.time {
+        SampleTime::Header => msg.header.stamp.seconds(),
+        SampleTime::Received => received(),
+    };
     topic
         .joints
         .iter()
@@ -106,7 +111,12 @@ mod tests {
                 field: JointField::Effort,
                 scale: 0.5,
             }],
+            time: SampleTime::Header,
         }
+    }
+
+    fn never() -> f64 {
+        panic!("the arrival time is not asked for with header stamps")
     }
 
     fn msg() -> JointState {
@@ -128,7 +138,7 @@ mod tests {
     #[test]
     fn each_joint_takes_its_own_index_and_the_scales() {
         let tp = topic();
-        let got = samples(&tp, &msg());
+        let got = samples(&tp, &msg(), never);
         assert_eq!(got.len(), 2);
         assert_eq!(got[0].0, "s-a");
         let a = got[0].1.as_ref().unwrap();
@@ -145,13 +155,13 @@ mod tests {
         let tp = topic();
         let mut m = msg();
         m.name = vec!["b".into()];
-        let got = samples(&tp, &m);
+        let got = samples(&tp, &m, never);
         assert_eq!(got[0].1.as_ref().unwrap_err().reason, Reason::MissingJoint);
         assert!(got[1].1.is_ok());
 
         let mut m = msg();
         m.effort = vec![6.0];
-        let got = samples(&tp, &m);
+        let got = samples(&tp, &m, never);
         let e = got[0].1.as_ref().unwrap_err();
         assert_eq!(e.reason, Reason::MissingField);
         assert!(e.detail.contains("has no effort"), "{}", e.detail);
@@ -159,16 +169,27 @@ mod tests {
 
         let mut m = msg();
         m.velocity[0] = f64::NAN;
-        let got = samples(&tp, &m);
+        let got = samples(&tp, &m, never);
         assert!(got[0].1.is_ok());
         assert_eq!(got[1].1.as_ref().unwrap_err().reason, Reason::NonFinite);
+    }
+
+    #[test]
+    fn with_received_time_the_arrival_is_t_whatever_the_stamp() {
+        let mut t = topic();
+        t.time = SampleTime::Received;
+        let mut m = msg();
+        m.header.stamp = Time::default();
+        let got = samples(&t, &m, || 1_765_000_000.25);
+        assert_eq!(got[0].1.as_ref().unwrap().t, 1_765_000_000.25);
+        assert_eq!(got[1].1.as_ref().unwrap().t, 1_765_000_000.25);
     }
 
     #[test]
     fn without_mapped_inputs_the_measurement_has_none() {
         let mut t = topic();
         t.inputs.clear();
-        let got = samples(&t, &msg());
+        let got = samples(&t, &msg(), never);
         assert_eq!(got[0].1.as_ref().unwrap().u, None);
     }
 }

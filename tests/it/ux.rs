@@ -308,7 +308,8 @@ fn readme_config_reference_matches_the_config_struct() {
     // fields of each topic.
     let ros2: kfml::ros2::config::Ros2File = serde_json::from_value(serde_json::json!({
         "keys": "ros2dds", "domain_id": 0,
-        "joint_states": [{"topic": "/j", "key": "j", "joints": {}, "outputs": {}, "inputs": {}}],
+        "joint_states": [{"topic": "/j", "key": "j", "joints": {}, "outputs": {}, "inputs": {},
+                          "time": "header"}],
         "diagnostics": {"enabled": true, "topic": "/d", "key": "d", "period_ms": 1,
                         "stale_after_ms": 1, "hardware_id": ""}
     }))
