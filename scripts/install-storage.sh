@@ -6,7 +6,7 @@
 # The crate is a cdylib + rlib; its default features ("dynamic_plugin", which declares the plugin's
 # entry point, and "zenoh/default", the same zenoh features as zenohd's) are the ones zenohd needs.
 # The plugin must be built by the same rustc and zenoh as zenohd (the loader refuses it otherwise),
-# so it is rebuilt when the toolchain changes. Cold: about 7 min on 2 cores (plus zenohd if missing).
+# so it is rebuilt when the toolchain changes. Cold: about 13 min on 2 cores (plus zenohd if missing).
 #
 #   scripts/install-storage.sh         # then see the lines it prints last
 set -euo pipefail
