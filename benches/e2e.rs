@@ -428,7 +428,17 @@ async fn spawn_router(port: u16) -> Child {
         "{} missing: run .ci/run, or set KFML_ZENOHD",
         bin.display()
     );
+    // The storage manager plugin of the fleet config's storages (scripts/install-storage.sh).
+    let plugins = std::env::var_os("KFML_STORAGE_PLUGINS").map_or_else(
+        || {
+            std::path::PathBuf::from(std::env::var_os("HOME").unwrap_or_default())
+                .join(".cache/kfml/storage/lib")
+        },
+        std::path::PathBuf::from,
+    );
     let router = Command::new(bin)
+        .arg("--plugin-search-dir")
+        .arg(plugins)
         .arg("-c")
         .arg(repo("config/fleet-zenohd.json5"))
         .args([

@@ -571,6 +571,154 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
     drop(daemons);
 }
 
+/// The whole fleet restarted at once (two daemons SIGTERMed together 10 s in, two new ones
+/// started once both are gone): no daemon keeps a replica of the checkpoints or baselines, so
+/// the new ones continue every stream's `seq` from the router's storages
+/// (`config/fleet-zenohd.json5`) and the samples meanwhile from the publisher's cache. Every
+/// measurement has an estimate, `seq` is contiguous, no baseline is learnt again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fleet_restarted_at_once_goes_on_from_the_routers_storage() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let (Some(bin), Some(plugins)) = (zenohd(), storage_plugins()) else {
+        return;
+    };
+    sim_publisher_bin();
+    let port = free_port();
+    let router_cfg = repo("config/fleet-zenohd.json5").display().to_string();
+    let _router = Router::start_with(
+        &bin,
+        &[
+            "--plugin-search-dir",
+            plugins.to_str().unwrap(),
+            "-c",
+            &router_cfg,
+            "-l",
+            &format!("tcp/127.0.0.1:{port}"),
+        ],
+    );
+    wait_listening(port).await;
+    let mut daemons = vec![daemon(port), daemon(port)];
+    let dump = LogDump(Mutex::new(
+        daemons.iter().map(|d| d.stderr.clone()).collect(),
+    ));
+    let watcher = open_mode("client", Some(port), None).await;
+    wait_members(&watcher, 2).await;
+    let (_sub, got) = watch_estimates(&watcher).await;
+    let (sim, t0) = start_run(port, &got).await;
+
+    tokio::time::sleep_until((t0 + Duration::from_secs(10)).into()).await;
+    for d in &daemons {
+        d.sigterm();
+    }
+    let stop_at = Instant::now();
+    for d in &mut daemons {
+        exits_cleanly(d);
+    }
+    assert!(statuses(&watcher).await.is_empty(), "no daemon left");
+    // Only the storage answers now: every stream's last checkpoint, and the baseline of every
+    // stream that had learnt one.
+    let learnt: HashSet<String> = got
+        .lock()
+        .unwrap()
+        .iter()
+        .filter(|a| a.e.baseline.as_deref() == Some("learnt"))
+        .map(|a| a.e.stream.clone())
+        .collect();
+    let stored = |key: &'static str| {
+        let watcher = &watcher;
+        async move { get(watcher, key).await.iter().filter(|r| r.is_ok()).count() }
+    };
+    assert_eq!(
+        stored("kfml/*/checkpoint").await,
+        STREAMS,
+        "checkpoints stored"
+    );
+    let handed = get(&watcher, "kfml/*/checkpoint")
+        .await
+        .iter()
+        .filter_map(|r| r.as_ref().ok())
+        .filter(|text| {
+            serde_json::from_str::<serde_json::Value>(text).unwrap()["handed_over"] == true
+        })
+        .count();
+    assert_eq!(
+        handed, STREAMS,
+        "stored checkpoints of the hand-over (the rest were lost at the daemons' close)"
+    );
+    let baselines = stored("kfml/*/baseline").await;
+    eprintln!(
+        "stored: {baselines} baselines ({} streams had learnt one)",
+        learnt.len()
+    );
+    assert!(baselines >= learnt.len(), "baselines stored: {baselines}");
+    let restart_at = Instant::now();
+    let mut fresh = vec![daemon(port), daemon(port)];
+    dump.0
+        .lock()
+        .unwrap()
+        .extend(fresh.iter().map(|d| d.stderr.clone()));
+    wait_members(&watcher, 2).await;
+
+    let by_stream = end_run(sim, &got, t0).await;
+    let duplicates = check_streams(&by_stream);
+    // The new daemons go on where the old ones stopped: their first estimate of each stream is
+    // the one after the last published before the stop (without the storage they would start
+    // the streams over at seq 0).
+    let old: HashSet<&str> = by_stream
+        .values()
+        .flat_map(|l| l.iter().filter(|a| a.at < stop_at))
+        .filter_map(|a| a.e.owner.as_deref())
+        .collect();
+    let restarted_at_zero: Vec<String> = by_stream
+        .iter()
+        .filter_map(|(stream, list)| {
+            // The old owners' last estimate (some come during their drain, after the stop).
+            let last_old = list
+                .iter()
+                .filter(|a| a.e.owner.as_deref().is_some_and(|o| old.contains(o)))
+                .map(|a| a.e.seq)
+                .max()?;
+            let first_new = list
+                .iter()
+                .find(|a| a.e.owner.as_deref().is_some_and(|o| !old.contains(o)))?;
+            (first_new.e.seq != last_old + 1)
+                .then(|| format!("{stream}: last {last_old}, then {}", first_new.e.seq))
+        })
+        .collect();
+    assert!(
+        restarted_at_zero.is_empty(),
+        "{} streams not continued after the restart: {:?}",
+        restarted_at_zero.len(),
+        &restarted_at_zero[..restarted_at_zero.len().min(5)]
+    );
+    // The first estimate of each stream after the restart: fitted, and how long after the stop.
+    let mut gaps: Vec<(f64, bool)> = by_stream
+        .values()
+        .filter_map(|list| list.iter().find(|a| a.at >= restart_at))
+        .map(|a| {
+            let fitted = a.e.fit.as_ref().is_some_and(|f| !f.skipped);
+            (a.at.duration_since(stop_at).as_secs_f64(), fitted)
+        })
+        .collect();
+    gaps.sort_by(|a, b| a.0.total_cmp(&b.0));
+    assert_eq!(gaps.len(), STREAMS);
+    summary("whole-fleet restart (from the SIGTERM)", &gaps);
+    eprintln!(
+        "new daemons started {:.2} s after the SIGTERM; duplicates (marked by epoch): {duplicates}",
+        restart_at.duration_since(stop_at).as_secs_f64()
+    );
+    let unfitted = gaps.iter().filter(|g| !g.1).count();
+    assert!(
+        unfitted * 50 <= gaps.len(),
+        "{unfitted} of {} streams began unfitted after the restart",
+        gaps.len()
+    );
+    for d in &mut fresh {
+        d.sigterm();
+        exits_cleanly(d);
+    }
+}
+
 /// A network cut: one of three daemons runs in its own network namespace, reaching the router
 /// over a veth pair, and the link is taken down 6 s in and up again 8 s later. The router
 /// drops the daemon when its 2 s lease runs out and the two others take its streams over from
@@ -616,11 +764,16 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
     let Some(ns) = Netns::create() else {
         return;
     };
+    let Some(plugins) = storage_plugins() else {
+        return;
+    };
     sim_publisher_bin();
     let port = free_port();
     let _router = Router::start_with(
         &bin,
         &[
+            "--plugin-search-dir",
+            plugins.to_str().unwrap(),
             "-c",
             router_cfg,
             "-l",

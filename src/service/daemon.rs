@@ -40,6 +40,9 @@ const FETCHES_AT_ONCE: usize = 8;
 /// How long, past the drain timeout, shutdown waits for the fits still in flight.
 const ABORT_GRACE: Duration = Duration::from_millis(300);
 
+/// How long the hand-over waits for each router to confirm it has the final checkpoints.
+const FLUSH_TIMEOUT: Duration = Duration::from_secs(1);
+
 /// A started daemon: session open, subscriptions and queryable declared. [`Daemon::run`] it.
 pub struct Daemon {
     pub(super) config: Arc<ServeConfig>,
@@ -384,6 +387,8 @@ impl Daemon {
             if let Err(e) = tokio::task::spawn_blocking(move || hand_over(&r)).await {
                 warn!("putting the final checkpoints: {e}");
             }
+            // Before the token goes and the session closes: the checkpoints must have left.
+            fleet::flush_to_routers(&session, FLUSH_TIMEOUT).await;
             if let Err(e) = token.undeclare().await {
                 warn!("withdrawing the liveliness token: {e}");
             }

@@ -506,6 +506,30 @@ pub fn zenohd() -> Option<PathBuf> {
     None
 }
 
+/// The folder of zenohd's storage manager plugin, which `config/fleet-zenohd.json5` needs:
+/// `KFML_STORAGE_PLUGINS`, else `~/.cache/kfml/storage/lib` (where `scripts/install-storage.sh`,
+/// run by `.ci/run`, puts it). Missing: a failure under CI, else a skip.
+pub fn storage_plugins() -> Option<PathBuf> {
+    let explicit = std::env::var_os("KFML_STORAGE_PLUGINS").map(PathBuf::from);
+    let path = explicit.clone().unwrap_or_else(|| {
+        PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache/kfml/storage/lib")
+    });
+    if path.join("libzenoh_plugin_storage_manager.so").exists() {
+        return Some(path);
+    }
+    if explicit.is_some() || std::env::var_os("CI").is_some() {
+        panic!(
+            "the storage manager plugin is not in {} (scripts/install-storage.sh builds it)",
+            path.display()
+        );
+    }
+    eprintln!(
+        "SKIPPED: the storage manager plugin is not in {}; run scripts/install-storage.sh",
+        path.display()
+    );
+    None
+}
+
 /// A zenohd child, killed on drop.
 pub struct Router(pub std::process::Child);
 
