@@ -44,8 +44,8 @@ def main():
             print(json.dumps({"error": "no subscriber matched"}), flush=True)
             sys.exit(2)
         time.sleep(0.05)
-    # The bridge's reader has matched; give its route to Zenoh a moment.
-    time.sleep(1.0)
+    # The bridge's reader has matched; give its route to Zenoh a moment (a loaded host is slower).
+    time.sleep(2.0)
     print(json.dumps({"matched": pub.get_subscription_count()}), flush=True)
 
     dt = float(rows[1]["t"]) - float(rows[0]["t"])
