@@ -34,9 +34,7 @@ const PENDING: usize = 32;
 
 /// Wall-clock time in milliseconds since the Unix epoch (what the page compares ages with).
 pub fn wall_ms() -> f64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64() * 1e3)
+    kfml_io::since_epoch().as_secs_f64() * 1e3
 }
 
 /// The part of an estimate the dashboard reads (the smoothed window and fit details are

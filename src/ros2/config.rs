@@ -12,7 +12,7 @@ use kfml_core::model::Model;
 
 use super::keys::KeyFormat;
 use super::msgs::JointState;
-use super::types::{TypeDescription, DIAGNOSTIC_ARRAY, JOINT_STATE};
+use super::types::{DIAGNOSTIC_ARRAY, JOINT_STATE};
 
 /// Default `/diagnostics` period when no fault changes, ms.
 pub const DEFAULT_DIAGNOSTICS_PERIOD_MS: u64 = 1000;
@@ -211,6 +211,8 @@ pub fn validate_topic(topic: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// The field of each of the model's `names` (its outputs or inputs, `what` one of them) from
+/// `given`, the topic's `<what>s` map at `at`.
 fn resolve_fields(
     what: &str,
     given: &BTreeMap<String, FieldMap>,
@@ -218,24 +220,20 @@ fn resolve_fields(
     at: &str,
 ) -> Result<Vec<FieldMap>> {
     if let Some(unknown) = given.keys().find(|k| !names.contains(k)) {
-        bail!(
-            "{at}.{what}: the model has no {} {unknown:?} (it has {names:?})",
-            what.trim_end_matches('s')
-        );
+        bail!("{at}.{what}s: the model has no {what} {unknown:?} (it has {names:?})");
     }
     names
         .iter()
         .map(|n| {
             let f = given.get(n).with_context(|| {
                 format!(
-                    "{at}.{what}: no field for the model's {} {n:?} (every one of {names:?} \
-                     needs one)",
-                    what.trim_end_matches('s')
+                    "{at}.{what}s: no field for the model's {what} {n:?} (every one of \
+                     {names:?} needs one)"
                 )
             })?;
             if !(f.scale.is_finite() && f.scale != 0.0) {
                 bail!(
-                    "{at}.{what}.{n}.scale: {} must be a finite, non-zero number",
+                    "{at}.{what}s.{n}.scale: {} must be a finite, non-zero number",
                     f.scale
                 );
             }
@@ -270,8 +268,8 @@ impl Ros2File {
                     bail!("{at}.joints.{joint}: stream {stream:?} is already fed by {other}");
                 }
             }
-            let outputs = resolve_fields("outputs", &t.outputs, &model.outputs, &at)?;
-            let inputs = resolve_fields("inputs", &t.inputs, &model.inputs, &at)?;
+            let outputs = resolve_fields("output", &t.outputs, &model.outputs, &at)?;
+            let inputs = resolve_fields("input", &t.inputs, &model.inputs, &at)?;
             let key = match &t.key {
                 Some(k) => k.clone(),
                 None => keys.topic_key(domain_id, &t.topic, &JOINT_STATE),
@@ -321,9 +319,6 @@ impl Ros2File {
         })
     }
 }
-
-/// The types a config publishes or reads, for the docs and the checks.
-pub const TYPES: [TypeDescription; 2] = [JOINT_STATE, DIAGNOSTIC_ARRAY];
 
 #[cfg(test)]
 mod tests {

@@ -284,11 +284,7 @@ impl Receiver {
         };
         match msg {
             Ok(m) => {
-                let received = || {
-                    std::time::SystemTime::now()
-                        .duration_since(std::time::UNIX_EPOCH)
-                        .map_or(0.0, |d| d.as_secs_f64())
-                };
+                let received = || kfml_io::since_epoch().as_secs_f64();
                 for (stream, r) in crate::ros2::joints::samples(t, &m, received) {
                     self.handle_in(stream, Kind::Measurement, Incoming::Ros(r), &t.key, now);
                 }

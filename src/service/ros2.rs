@@ -1,6 +1,6 @@
 //! The daemon's ROS 2 side ([`crate::ros2`]): the `/diagnostics` publisher, and with rmw_zenoh
 //! keys the liveliness tokens that put the daemon in the ROS graph. The JointState subscribers
-//! hand their samples to the receiver ([`super::receiver::Receiver::handle_joint_state`]).
+//! hand their samples to the receiver (`Receiver::handle_joint_state`).
 //!
 //! The fit workers only refresh their stream's [`Snapshot`] under a lock; a `kfml-diagnostics`
 //! thread writes and puts the arrays: every `period` one with every stream's status, and
@@ -10,7 +10,7 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use tracing::{info, warn};
@@ -23,6 +23,7 @@ use kfml_core::model::Model;
 use kfml_core::wire::Estimate;
 
 use super::baselines::BaselineStore;
+use super::stream::lock;
 use crate::config::ServeConfig;
 use crate::ros2::config::{DiagnosticsConfig, Ros2Config};
 use crate::ros2::diagnostics::{stale, status, Snapshot};
@@ -54,6 +55,16 @@ struct Board {
     stop: bool,
 }
 
+/// What the diagnostics thread publishes next.
+enum Due {
+    /// The statuses of these streams, whose fault decision changed.
+    Changed(Vec<String>),
+    /// Every stream's status, at the period.
+    Full,
+    /// Every stream's status, the last time (the daemon stops).
+    Last,
+}
+
 /// The latest estimate of every stream, for `/diagnostics` (shared by the streams' sinks).
 #[derive(Debug)]
 pub struct DiagnosticsBoard {
@@ -68,10 +79,6 @@ pub struct DiagnosticsBoard {
     file_reference: Option<Arc<Baseline>>,
     board: Mutex<Board>,
     wake: Condvar,
-}
-
-fn lock(m: &Mutex<Board>) -> std::sync::MutexGuard<'_, Board> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 impl DiagnosticsBoard {
@@ -134,24 +141,23 @@ impl DiagnosticsBoard {
         self.wake.notify_one();
     }
 
-    /// Waits until the full array is due at `full_at` or changed statuses are; returns the
-    /// changed streams to publish (empty when the full array is due) and whether to go on.
-    fn wait(&self, full_at: Instant) -> (Option<Vec<String>>, bool) {
+    /// Waits until the full array is due at `full_at`, changed statuses are, or the board stops.
+    fn wait(&self, full_at: Instant) -> Due {
         let mut b = lock(&self.board);
         loop {
             if b.stop {
-                return (None, false);
+                return Due::Last;
             }
             let now = Instant::now();
             let urgent_at = b.changed_at.map(|t| t + FAULT_FLUSH);
             if urgent_at.is_some_and(|at| at <= now) {
                 b.changed_at = None;
-                return (Some(std::mem::take(&mut b.changed)), true);
+                return Due::Changed(std::mem::take(&mut b.changed));
             }
             if full_at <= now {
                 b.changed.clear();
                 b.changed_at = None;
-                return (None, true);
+                return Due::Full;
             }
             let until = urgent_at.map_or(full_at, |u| u.min(full_at));
             b = self
@@ -210,11 +216,9 @@ impl DiagnosticsBoard {
     }
 }
 
-/// The wall clock as a ROS time.
+/// The wall clock as a ROS time, and in nanoseconds (rmw_zenoh's source time).
 fn wall_time() -> (Time, i64) {
-    let d = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .unwrap_or_default();
+    let d = kfml_io::since_epoch();
     let time = Time {
         sec: d.as_secs().min(i32::MAX as u64) as i32,
         nanosec: d.subsec_nanos(),
@@ -234,6 +238,18 @@ pub fn node(session: &zenoh::Session, ros2: &Ros2Config) -> Node {
     }
 }
 
+/// The rmw_zenoh token of the daemon's diagnostics publisher on `topic` (its gid is the token's
+/// hash).
+fn diagnostics_token(node: &Node, topic: &str) -> String {
+    node.entity_token(
+        EntityKind::Publisher,
+        DIAGNOSTICS_ENTITY,
+        topic,
+        &DIAGNOSTIC_ARRAY,
+        rmw::QOS_RELIABLE_VOLATILE_DEPTH_10,
+    )
+}
+
 /// The rmw_zenoh liveliness tokens of the daemon: its node, its JointState subscriptions and its
 /// diagnostics publisher, so that `ros2 node list` and `ros2 topic list` show them. Held until
 /// dropped. None with ros2dds keys (the bridge makes the DDS side's graph).
@@ -247,13 +263,7 @@ pub async fn declare_graph(
     let n = node(session, ros2);
     let mut keys = vec![n.token()];
     if let Some(d) = &ros2.diagnostics {
-        keys.push(n.entity_token(
-            EntityKind::Publisher,
-            DIAGNOSTICS_ENTITY,
-            &d.topic,
-            &DIAGNOSTIC_ARRAY,
-            rmw::QOS_RELIABLE_VOLATILE_DEPTH_10,
-        ));
+        keys.push(diagnostics_token(&n, &d.topic));
     }
     for (i, t) in ros2.joint_states.iter().enumerate() {
         keys.push(n.entity_token(
@@ -302,13 +312,9 @@ impl DiagnosticsPublisher {
         // rmw_zenoh readers drop a sample without the attachment, and count a gap in its
         // sequence numbers as lost messages.
         let gid = (ros2.keys == KeyFormat::RmwZenoh).then(|| {
-            let n = node(&session, ros2);
-            rmw::gid(&n.entity_token(
-                EntityKind::Publisher,
-                DIAGNOSTICS_ENTITY,
+            rmw::gid(&diagnostics_token(
+                &node(&session, ros2),
                 &board.config.topic,
-                &DIAGNOSTIC_ARRAY,
-                rmw::QOS_RELIABLE_VOLATILE_DEPTH_10,
             ))
         });
         info!(
@@ -321,21 +327,23 @@ impl DiagnosticsPublisher {
                 let mut seq: i64 = 0;
                 let mut full_at = Instant::now() + period;
                 loop {
-                    let (changed, go_on) = b.wait(full_at);
+                    let due = b.wait(full_at);
                     let (stamp, ns) = wall_time();
-                    let array = match &changed {
-                        Some(ids) => b.array(Some(ids), stamp),
-                        None => {
+                    let array = match &due {
+                        Due::Changed(ids) => b.array(Some(ids), stamp),
+                        Due::Full | Due::Last => {
                             full_at = Instant::now() + period;
                             b.array(None, stamp)
                         }
                     };
-                    if !array.status.is_empty() || changed.is_none() {
+                    // A change of a stream gone meanwhile leaves nothing to say; the full array
+                    // goes out even when empty.
+                    if !array.status.is_empty() || !matches!(due, Due::Changed(_)) {
                         seq += 1;
                         let attachment = gid.map(|g| rmw::attachment(seq, ns, &g));
                         publish(&session, &key, &array, attachment);
                     }
-                    if !go_on {
+                    if matches!(due, Due::Last) {
                         return;
                     }
                 }

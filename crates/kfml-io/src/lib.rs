@@ -6,7 +6,8 @@
 //! - [`logging`]: `--log-format text|json` and the `tracing` subscriber;
 //! - [`simpub`]: publishing simulated streams (the core's simulator) over Zenoh, used by
 //!   `sim-publisher` and `kfml demo`;
-//! - [`shutdown_signal`]: SIGINT / SIGTERM as a future.
+//! - [`shutdown_signal`]: SIGINT / SIGTERM as a future;
+//! - [`since_epoch`]: the wall clock.
 //!
 //! It depends on the estimation core (`kfml-core`) and on Zenoh, never on the daemon.
 
@@ -16,6 +17,13 @@ pub mod simpub;
 pub mod zenoh_args;
 
 use tracing::warn;
+
+/// The wall clock: the time since the Unix epoch (zero for a clock set before it).
+pub fn since_epoch() -> std::time::Duration {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default()
+}
 
 /// Resolves on SIGINT or SIGTERM (Ctrl-C only, off Unix).
 pub async fn shutdown_signal() {
