@@ -6,6 +6,7 @@
 //! takeover's first estimate is fitted, and once the set settles each stream has one owner.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -158,6 +159,16 @@ async fn end_run(
     }
     assert_eq!(by_stream.len(), STREAMS, "streams with estimates");
     by_stream
+}
+
+/// zenohd with the router config `cfg` and the storage manager plugin from `plugins`,
+/// listening on `listen`.
+fn fleet_router(bin: &PathBuf, plugins: &Path, cfg: &str, listen: &[String]) -> Router {
+    let mut args = vec!["--plugin-search-dir", plugins.to_str().unwrap(), "-c", cfg];
+    for l in listen {
+        args.extend(["-l", l.as_str()]);
+    }
+    Router::start_with(bin, &args)
 }
 
 /// Seconds of samples each stream learns its baseline from (`--baseline learn`): learnt before
@@ -585,16 +596,11 @@ async fn a_fleet_restarted_at_once_goes_on_from_the_routers_storage() {
     sim_publisher_bin();
     let port = free_port();
     let router_cfg = repo("config/fleet-zenohd.json5").display().to_string();
-    let _router = Router::start_with(
+    let _router = fleet_router(
         &bin,
-        &[
-            "--plugin-search-dir",
-            plugins.to_str().unwrap(),
-            "-c",
-            &router_cfg,
-            "-l",
-            &format!("tcp/127.0.0.1:{port}"),
-        ],
+        &plugins,
+        &router_cfg,
+        &[format!("tcp/127.0.0.1:{port}")],
     );
     wait_listening(port).await;
     let mut daemons = vec![daemon(port), daemon(port)];
@@ -769,19 +775,11 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
     };
     sim_publisher_bin();
     let port = free_port();
-    let _router = Router::start_with(
-        &bin,
-        &[
-            "--plugin-search-dir",
-            plugins.to_str().unwrap(),
-            "-c",
-            router_cfg,
-            "-l",
-            &format!("tcp/127.0.0.1:{port}"),
-            "-l",
-            &format!("tcp/{}:{port}", ns.host_ip),
-        ],
-    );
+    let listen = [
+        format!("tcp/127.0.0.1:{port}"),
+        format!("tcp/{}:{port}", ns.host_ip),
+    ];
+    let _router = fleet_router(&bin, &plugins, router_cfg, &listen);
     wait_listening(port).await;
     let far_args = fleet_args(&format!("tcp/{}:{port}", ns.host_ip));
     let mut daemons = vec![

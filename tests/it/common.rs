@@ -483,24 +483,32 @@ impl InProcessDaemon {
 /// installs it, outside the clone). Missing: a failure under CI (`CI` or `KFML_ZENOHD` set),
 /// else a skip.
 pub fn zenohd() -> Option<PathBuf> {
-    let explicit = std::env::var_os("KFML_ZENOHD").map(PathBuf::from);
+    installed(
+        "KFML_ZENOHD",
+        ".cache/kfml/zenohd-linger1/bin/zenohd",
+        ".ci/run (TCP_LINGER_TIMEOUT=1 cargo install zenohd --version 1.10.2)",
+    )
+}
+
+/// A part of a test that lives outside the clone: `$var`, else `~/<default>`, when it exists.
+/// Missing: a failure when `var` or `CI` is set, else a skip (None) with a message naming
+/// `installer`, what installs it.
+pub fn installed(var: &str, default: &str, installer: &str) -> Option<PathBuf> {
+    let explicit = std::env::var_os(var).map(PathBuf::from);
     let path = explicit.clone().unwrap_or_else(|| {
-        let home = std::env::var_os("HOME")
-            .map(PathBuf::from)
-            .unwrap_or_default();
-        home.join(".cache/kfml/zenohd-linger1/bin/zenohd")
+        PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(default)
     });
     if path.exists() {
         return Some(path);
     }
     if explicit.is_some() || std::env::var_os("CI").is_some() {
         panic!(
-            "zenohd not found at {} (.ci/run installs it: TCP_LINGER_TIMEOUT=1 cargo install zenohd --version 1.10.2)",
+            "{} not found ({var}); {installer} installs it",
             path.display()
         );
     }
     eprintln!(
-        "SKIPPED: zenohd not found at {}; run .ci/run or set KFML_ZENOHD",
+        "SKIPPED: {} not found; run {installer} or set {var}",
         path.display()
     );
     None
@@ -510,24 +518,11 @@ pub fn zenohd() -> Option<PathBuf> {
 /// `KFML_STORAGE_PLUGINS`, else `~/.cache/kfml/storage/lib` (where `scripts/install-storage.sh`,
 /// run by `.ci/run`, puts it). Missing: a failure under CI, else a skip.
 pub fn storage_plugins() -> Option<PathBuf> {
-    let explicit = std::env::var_os("KFML_STORAGE_PLUGINS").map(PathBuf::from);
-    let path = explicit.clone().unwrap_or_else(|| {
-        PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache/kfml/storage/lib")
-    });
-    if path.join("libzenoh_plugin_storage_manager.so").exists() {
-        return Some(path);
-    }
-    if explicit.is_some() || std::env::var_os("CI").is_some() {
-        panic!(
-            "the storage manager plugin is not in {} (scripts/install-storage.sh builds it)",
-            path.display()
-        );
-    }
-    eprintln!(
-        "SKIPPED: the storage manager plugin is not in {}; run scripts/install-storage.sh",
-        path.display()
-    );
-    None
+    installed(
+        "KFML_STORAGE_PLUGINS",
+        ".cache/kfml/storage/lib",
+        "scripts/install-storage.sh",
+    )
 }
 
 /// A zenohd child, killed on drop.

@@ -18,33 +18,14 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+use kfml::ros2::msgs::{DiagnosticStatus, KeyValue};
+
 use crate::common::*;
+use crate::serve_ros2::assert_matches_estimate;
 
 /// CycloneDDS (inside the bridge) on the loopback interface only.
 const CYCLONEDDS_LOOPBACK: &str = "<CycloneDDS><Domain><General><Interfaces>\
     <NetworkInterface address=\"127.0.0.1\"/></Interfaces></General></Domain></CycloneDDS>";
-
-/// `$var`, else `~/<default>`, if it exists; a failure under CI when missing, else None.
-fn installed(var: &str, default: &str) -> Option<PathBuf> {
-    let explicit = std::env::var_os(var).map(PathBuf::from);
-    let path = explicit.clone().unwrap_or_else(|| {
-        PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(default)
-    });
-    if path.exists() {
-        return Some(path);
-    }
-    if explicit.is_some() || std::env::var_os("CI").is_some() {
-        panic!(
-            "{} not found ({var}); scripts/install-ros2.sh installs it",
-            path.display()
-        );
-    }
-    eprintln!(
-        "SKIPPED: {} not found; run scripts/install-ros2.sh or set {var}",
-        path.display()
-    );
-    None
-}
 
 /// A child whose stdout lines (JSON) are gathered; killed on drop.
 struct Node {
@@ -113,21 +94,45 @@ fn ros_node(python: &PathBuf, domain: u32, script: &str, args: &[&str]) -> Comma
     cmd
 }
 
+/// A status as the listener printed it (`values` as an object).
+fn status_of(v: &Value) -> DiagnosticStatus {
+    let text = |k: &str| v[k].as_str().unwrap_or_default().to_string();
+    DiagnosticStatus {
+        level: v["level"].as_u64().expect("a level") as u8,
+        name: text("name"),
+        message: text("message"),
+        hardware_id: text("hardware_id"),
+        values: v["values"]
+            .as_object()
+            .expect("values")
+            .iter()
+            .map(|(key, value)| KeyValue {
+                key: key.clone(),
+                value: value.as_str().unwrap_or_default().to_string(),
+            })
+            .collect(),
+    }
+}
+
 fn kv<'a>(status: &'a Value, key: &str) -> &'a str {
     status["values"][key]
         .as_str()
         .unwrap_or_else(|| panic!("no {key} in {status}"))
 }
 
-fn num(status: &Value, key: &str) -> f64 {
-    kv(status, key).parse().unwrap()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn joint_states_from_rclpy_reach_diagnostics_in_rclpy_through_the_bridge() {
     let (Some(python), Some(plugins), Some(zenohd)) = (
-        installed("KFML_ROS_PYTHON", ".cache/kfml/ros-venv/bin/python"),
-        installed("KFML_ROS2DDS_PLUGINS", ".cache/kfml/ros2dds/lib"),
+        installed(
+            "KFML_ROS_PYTHON",
+            ".cache/kfml/ros-venv/bin/python",
+            "scripts/install-ros2.sh",
+        ),
+        installed(
+            "KFML_ROS2DDS_PLUGINS",
+            ".cache/kfml/ros2dds/lib",
+            "scripts/install-ros2.sh",
+        ),
         zenohd(),
     ) else {
         return;
@@ -233,27 +238,7 @@ async fn joint_states_from_rclpy_reach_diagnostics_in_rclpy_through_the_bridge()
     let mut checked = 0;
     for a in &arrays {
         for s in a["status"].as_array().into_iter().flatten() {
-            let seq: u64 = kv(s, "seq").parse().unwrap();
-            let e = est.iter().find(|e| e.seq == seq).expect("its estimate");
-            assert_eq!(num(s, "t"), e.t);
-            for (name, v) in &e.parameters {
-                assert_eq!(num(s, name), *v, "{name} at seq {seq}");
-                if let Some(std) = e.std.get(name).copied().flatten() {
-                    assert_eq!(num(s, &format!("{name}.std")), std);
-                }
-            }
-            if let Some(a) = &e.adequacy {
-                assert_eq!(num(s, "nis.p_value"), a.nis.p_value);
-            }
-            if let Some(onset) = e.fault.onset {
-                assert_eq!(num(s, "onset"), onset);
-            }
-            let level = match (e.fault.active, e.fault.kind) {
-                (false, _) => 0,
-                (true, Some(kfml_core::detect::FaultKind::Mismatch)) => 1,
-                (true, _) => 2,
-            };
-            assert_eq!(s["level"], level, "level at seq {seq}");
+            assert_matches_estimate(&status_of(s), &est);
             checked += 1;
         }
     }

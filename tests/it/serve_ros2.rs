@@ -88,8 +88,9 @@ fn num(s: &DiagnosticStatus, key: &str) -> f64 {
     value(s, key).parse().unwrap()
 }
 
-/// The status's numbers equal those of the estimate with its `seq`.
-fn assert_matches_estimate(s: &DiagnosticStatus, estimates: &[Estimate]) {
+/// The status's numbers equal those of the estimate with its `seq`, and its level is that of
+/// the estimate's decision.
+pub(crate) fn assert_matches_estimate(s: &DiagnosticStatus, estimates: &[Estimate]) {
     let seq: u64 = value(s, "seq").parse().unwrap();
     let e = estimates
         .iter()
@@ -97,7 +98,7 @@ fn assert_matches_estimate(s: &DiagnosticStatus, estimates: &[Estimate]) {
         .expect("its estimate");
     assert_eq!(num(s, "t"), e.t);
     for (name, v) in &e.parameters {
-        assert_eq!(num(s, name), *v, "{name}");
+        assert_eq!(num(s, name), *v, "{name} at seq {seq}");
         if let Some(std) = e.std.get(name).copied().flatten() {
             assert_eq!(num(s, &format!("{name}.std")), std, "{name}.std");
         }
@@ -117,6 +118,14 @@ fn assert_matches_estimate(s: &DiagnosticStatus, estimates: &[Estimate]) {
         e.fault.parameters.join(","),
         "seq {seq}"
     );
+    // The level of the decision's kind, unless the status went STALE after the run's end.
+    let level = match (e.fault.active, e.fault.kind) {
+        (false, _) => 0,
+        (true, Some(kfml_core::detect::FaultKind::Mismatch)) => 1,
+        (true, _) => 2,
+    };
+    let stale = s.level == 3 && s.message.starts_with("no estimate for");
+    assert!(s.level == level || stale, "level {} at seq {seq}", s.level);
 }
 
 /// Plays case a (θ 1 → 1.5, σ 1 → 10 at t = 10 s) as JointStates on `in_key`, plus a message
