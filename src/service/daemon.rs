@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use tokio::sync::Notify;
-use tracing::{error, info, warn};
+use tracing::{debug, error, info, warn};
 
 use crate::config::ServeConfig;
 
@@ -40,7 +40,7 @@ const FETCHES_AT_ONCE: usize = 8;
 /// How long, past the drain timeout, shutdown waits for the fits still in flight.
 const ABORT_GRACE: Duration = Duration::from_millis(300);
 
-/// How long the hand-over waits for each router to confirm it has the final checkpoints.
+/// How long [`flush_to_routers`] waits for each router.
 const FLUSH_TIMEOUT: Duration = Duration::from_secs(1);
 
 /// A started daemon: session open, subscriptions and queryable declared. [`Daemon::run`] it.
@@ -388,7 +388,7 @@ impl Daemon {
                 warn!("putting the final checkpoints: {e}");
             }
             // Before the token goes and the session closes: the checkpoints must have left.
-            fleet::flush_to_routers(&session, FLUSH_TIMEOUT).await;
+            flush_to_routers(&session, FLUSH_TIMEOUT).await;
             if let Err(e) = token.undeclare().await {
                 warn!("withdrawing the liveliness token: {e}");
             }
@@ -438,6 +438,8 @@ impl Daemon {
             "stopped"
         );
         if owns_session {
+            // The drained estimates, the last digest and diagnostics must have left first.
+            flush_to_routers(&session, FLUSH_TIMEOUT).await;
             session
                 .close()
                 .await
@@ -676,7 +678,7 @@ async fn serve_checkpoints(queryable: Queryable, store: Arc<CheckpointStore>, pr
                 .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
                 .await
             {
-                tracing::debug!("checkpoint reply failed: {e}");
+                debug!("checkpoint reply failed: {e}");
             }
         }
     }
@@ -699,4 +701,29 @@ fn hand_over(registry: &Registry) {
         streams = streams.len(),
         "handed the streams over: final checkpoints put"
     );
+}
+
+/// Waits until every router the session is linked to has what was put before (at most
+/// `timeout` per router): a get on the router's admin space (`@/<zid>/router`) is answered only
+/// after the router has taken the messages queued before it on the same link. Closing the session
+/// right after a put can otherwise lose it — seen: a daemon's final checkpoints, put at SIGTERM,
+/// never reached the router's storage. (A peer reached directly, without a router, is not
+/// waited for.)
+async fn flush_to_routers(session: &zenoh::Session, timeout: Duration) {
+    let routers: Vec<_> = session.info().routers_zid().await.collect();
+    for zid in routers {
+        let key = format!("@/{zid}/router");
+        match session.get(&key).timeout(timeout).await {
+            Ok(replies) => {
+                let mut answered = false;
+                while let Ok(r) = replies.recv_async().await {
+                    answered |= r.result().is_ok();
+                }
+                if !answered {
+                    debug!("no reply from {key} within {timeout:?}");
+                }
+            }
+            Err(e) => debug!("get {key}: {e}"),
+        }
+    }
 }

@@ -213,30 +213,6 @@ pub async fn fetch_baseline(
         .find_map(|s| fitting_baseline(s, model, window))
 }
 
-/// Waits until every router the session is linked to has what was put before (at most
-/// `timeout` per router): a get on the router's admin space (`@/<zid>/router`) is answered only
-/// after the router has taken the messages queued before it on the same link. Closing the session
-/// right after a put can otherwise lose it — seen: a daemon's final checkpoints, put at SIGTERM,
-/// never reached the router's storage.
-pub async fn flush_to_routers(session: &zenoh::Session, timeout: Duration) {
-    let routers: Vec<_> = session.info().routers_zid().await.collect();
-    for zid in routers {
-        let key = format!("@/{zid}/router");
-        match session.get(&key).timeout(timeout).await {
-            Ok(replies) => {
-                let mut answered = false;
-                while let Ok(r) = replies.recv_async().await {
-                    answered |= r.result().is_ok();
-                }
-                if !answered {
-                    debug!("no reply from {key} within {timeout:?}");
-                }
-            }
-            Err(e) => debug!("get {key}: {e}"),
-        }
-    }
-}
-
 /// Whether the session has a link to any router or peer: a daemon without one is cut off
 /// from the fleet (the others will take its streams), not left alone in it.
 pub async fn connected(session: &zenoh::Session) -> bool {
