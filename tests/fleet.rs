@@ -22,8 +22,13 @@ use common::*;
 
 /// Streams of the run.
 const STREAMS: usize = 300;
-/// Samples per stream (case a: 31.4 s at 10 Hz).
+/// Samples per stream (case a: 31.4 s of data at 10 Hz).
 const SAMPLES: usize = 315;
+/// The publisher's pace, × real time: half the case's 10 Hz, 62.8 s of run. At full pace the
+/// 300 streams, the three daemons and the router used 1.8 of the two cores, and a slower host
+/// fell behind the samples (a takeover then looks seconds long, and estimates went missing).
+/// `KFML_FLEET_SPEED` sets another pace.
+const SPEED: &str = "0.5";
 
 #[derive(Debug, Clone, Deserialize)]
 struct Fit {
@@ -98,7 +103,7 @@ async fn watch_estimates(
     (sub, got)
 }
 
-/// Starts `sim-publisher --streams 300 --stagger` (case a, 31.4 s at 10 Hz) through the router
+/// Starts `sim-publisher --streams 300 --stagger --speed 0.5` (case a, 62.8 s at 5 Hz) through the router
 /// on `port`; returns it once the first estimates came, with that moment (the run's clock).
 async fn start_run(port: u16, got: &Mutex<Vec<Arrival>>) -> (std::process::Child, Instant) {
     let sim = Command::new(sim_publisher_bin())
@@ -108,7 +113,7 @@ async fn start_run(port: u16, got: &Mutex<Vec<Arrival>>) -> (std::process::Child
             "--streams",
             &STREAMS.to_string(),
             "--speed",
-            "1",
+            &std::env::var("KFML_FLEET_SPEED").unwrap_or_else(|_| SPEED.into()),
             "--stagger",
         ])
         .args(["--no-truth", "--wait", "20"])
@@ -143,7 +148,7 @@ async fn end_run(
         String::from_utf8_lossy(&out.stderr)
     );
     let mut last = (got.lock().unwrap().len(), Instant::now());
-    while last.1.elapsed() < Duration::from_secs(2) && t0.elapsed() < Duration::from_secs(90) {
+    while last.1.elapsed() < Duration::from_secs(2) && t0.elapsed() < Duration::from_secs(150) {
         tokio::time::sleep(Duration::from_millis(200)).await;
         let n = got.lock().unwrap().len();
         if n != last.0 {
@@ -263,9 +268,16 @@ fn summary(name: &str, t: &[(f64, bool)]) -> (f64, f64) {
     (med, max)
 }
 
+/// How long after the set settled (every daemon answers and sees every member) a hand-over may
+/// still be under way: the old owner's last estimates of its drain, the new owner's wait for the
+/// final checkpoint (up to 1.5 s after a cut) and its replay.
+const HAND_OVER_S: f64 = 4.0;
+
 /// Per stream: `seq` contiguous 0 … SAMPLES−1 with one `t` each, a duplicate only with another
-/// owner or epoch, one owner over the last 3 s of samples. Returns the number of duplicates.
-fn check_streams(by_stream: &HashMap<String, Vec<Arrival>>) -> usize {
+/// owner or epoch, and one owner for every estimate that arrived `HAND_OVER_S` after the set
+/// settled at `settled` (at least 2 s of them). Returns the number of duplicates.
+fn check_streams(by_stream: &HashMap<String, Vec<Arrival>>, settled: Instant) -> usize {
+    let from = settled + Duration::from_secs_f64(HAND_OVER_S);
     let mut duplicates = 0;
     let mut missing = vec![];
     for (stream, list) in by_stream {
@@ -323,13 +335,19 @@ fn check_streams(by_stream: &HashMap<String, Vec<Arrival>>) -> usize {
                 &relearning[..relearning.len().min(5)]
             ));
         }
-        // Settled: one owner over the last 3 s of samples.
-        let late: HashSet<&str> = list
-            .iter()
-            .filter(|a| a.e.seq + 30 >= SAMPLES as u64)
-            .filter_map(|a| a.e.owner.as_deref())
-            .collect();
-        assert_eq!(late.len(), 1, "{stream}: owners at the end {late:?}");
+        // Settled: one owner once the hand-overs are done, over at least 2 s of samples.
+        let late: Vec<&Arrival> = list.iter().filter(|a| a.at >= from).collect();
+        assert!(
+            late.len() >= 20,
+            "{stream}: {} estimates after the set settled; the run ended too soon after it",
+            late.len()
+        );
+        let owners: HashSet<&str> = late.iter().filter_map(|a| a.e.owner.as_deref()).collect();
+        assert_eq!(
+            owners.len(),
+            1,
+            "{stream}: owners after the set settled {owners:?}"
+        );
     }
     assert!(
         missing.is_empty(),
@@ -508,7 +526,8 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
 
     // 4. The rest of a rolling restart: the SIGTERMed daemon's replacement joins, then the
     //    last original daemon is SIGTERMed and replaced, one at a time; every daemon of the
-    //    run has been replaced once.
+    //    run has been replaced once. Early enough for the set to settle well before the run
+    //    ends (62.8 s), on a loaded host too.
     let mut old = vec![std::mem::replace(&mut daemons[1], daemon(port))];
     dump.0.lock().unwrap().push(daemons[1].stderr.clone());
     wait_members(&watcher, 3).await;
@@ -519,6 +538,11 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
     old.push(std::mem::replace(&mut daemons[2], daemon(port)));
     dump.0.lock().unwrap().push(daemons[2].stderr.clone());
     wait_members(&watcher, 3).await;
+    let settled_at = Instant::now();
+    eprintln!(
+        "the set settled {:.1} s into the run",
+        settled_at.duration_since(t0).as_secs_f64()
+    );
 
     let by_stream = end_run(sim, &got, t0).await;
     let settled = statuses(&watcher).await;
@@ -541,7 +565,7 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
         "kfml fleet status: {table}"
     );
 
-    let duplicates = check_streams(&by_stream);
+    let duplicates = check_streams(&by_stream, settled_at);
     eprintln!("duplicates (marked by epoch): {duplicates}");
 
     let kill = takeovers(&by_stream, &killed, kill_at);
@@ -664,9 +688,10 @@ async fn a_fleet_restarted_at_once_goes_on_from_the_routers_storage() {
         .unwrap()
         .extend(fresh.iter().map(|d| d.stderr.clone()));
     wait_members(&watcher, 2).await;
+    let settled = Instant::now();
 
     let by_stream = end_run(sim, &got, t0).await;
-    let duplicates = check_streams(&by_stream);
+    let duplicates = check_streams(&by_stream, settled);
     // The new daemons go on where the old ones stopped: their first estimate of each stream is
     // the one after the last published before the stop (without the storage they would start
     // the streams over at seq 0).
@@ -735,9 +760,10 @@ async fn a_fleet_restarted_at_once_goes_on_from_the_routers_storage() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_daemon_cut_off_and_back_leaves_no_gap() {
     let router_cfg = repo("config/fleet-zenohd.json5").display().to_string();
-    // 2 s of lease, the 1 s linger, the 0.3 s grace and the takeover itself; a loaded host's
-    // margin.
-    cut_and_back(&router_cfg, 8.0, 5.0).await;
+    // 2 s of lease, the 1 s linger, the 0.3 s grace and the takeover itself: 3.5-4.3 s max
+    // here, 5.1 s with two busy loops beside the test; a loaded host's margin. Zenoh's 10 s
+    // linger (the regression this guards against) took 11.7 s.
+    cut_and_back(&router_cfg, 8.0, 7.0).await;
 }
 
 /// The same with a router on Zenoh's default 10 s lease (its 1 s block wait kept) and a 5 s
@@ -755,8 +781,9 @@ async fn a_daemon_that_missed_its_cut_rejoins_without_a_gap() {
                  block: { wait_before_close: 1000000 } } } } } } }"#,
     )
     .unwrap();
-    // Measured 5.5-5.6 s median, 6.1-6.3 s max: this router is slower to drop a silent client.
-    cut_and_back(&cfg.display().to_string(), 5.0, 9.0).await;
+    // Measured 5.2-6.2 s median, 5.4-6.8 s max (with two busy loops beside the test too): this
+    // router is slower to drop a silent client.
+    cut_and_back(&cfg.display().to_string(), 5.0, 10.0).await;
 }
 
 /// One daemon of three cut off for `down_s` seconds, 6 s into the run, behind a router with
@@ -812,6 +839,7 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
     ns.link(true);
     let back_at = Instant::now();
     wait_members(&watcher, 3).await;
+    let rejoined = Instant::now();
     eprintln!(
         "the cut daemon was back in the fleet {:.2} s after the link",
         back_at.elapsed().as_secs_f64()
@@ -819,7 +847,7 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
 
     let by_stream = end_run(sim, &got, t0).await;
     let settled = statuses(&watcher).await;
-    let duplicates = check_streams(&by_stream);
+    let duplicates = check_streams(&by_stream, rejoined);
     eprintln!("duplicates (marked by epoch): {duplicates}");
 
     let taken = takeovers(&by_stream, &cut, cut_at);
