@@ -131,6 +131,7 @@ pub async fn query(key: String, args: &ClientArgs) -> Result<()> {
         .context("cannot open the Zenoh session")?;
     let replies = session
         .get(&key)
+        .with(kfml_io::replies())
         .timeout(Duration::from_secs_f64(args.timeout))
         .await
         .map_err(anyhow::Error::from_boxed)

@@ -59,6 +59,7 @@ pub async fn statuses(
     let key = Keys::new(prefix).status();
     let replies = session
         .get(&key)
+        .with(kfml_io::replies())
         .consolidation(ConsolidationMode::None)
         .timeout(timeout)
         .await

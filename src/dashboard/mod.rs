@@ -456,7 +456,12 @@ pub async fn run(opts: DashboardOptions, shutdown: impl Future<Output = ()>) -> 
 async fn catch_up(session: zenoh::Session, keys: Keys, fleet: Arc<Mutex<Fleet>>) {
     for what in ["status", "baseline"] {
         let key = keys.all(what);
-        let Ok(replies) = session.get(&key).timeout(Duration::from_secs(3)).await else {
+        let Ok(replies) = session
+            .get(&key)
+            .with(kfml_io::replies())
+            .timeout(Duration::from_secs(3))
+            .await
+        else {
             continue;
         };
         while let Ok(reply) = replies.recv_async().await {

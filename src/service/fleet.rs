@@ -295,6 +295,7 @@ async fn get(
     let start = std::time::Instant::now();
     let mut get = session
         .get(key)
+        .with(kfml_io::replies())
         .target(QueryTarget::All)
         .consolidation(ConsolidationMode::None)
         .timeout(timeout);

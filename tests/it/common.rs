@@ -165,6 +165,7 @@ pub async fn connect(port: u16) -> zenoh::Session {
 pub async fn get(session: &zenoh::Session, key: &str) -> Vec<Result<String, String>> {
     let replies = session
         .get(key)
+        .with(kfml_io::replies())
         .timeout(Duration::from_secs(2))
         .await
         .expect("get");
