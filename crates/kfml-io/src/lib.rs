@@ -73,7 +73,9 @@ mod tests {
     /// call never returns; with `replies()` it returns them all.
     #[test]
     fn a_get_with_more_replies_than_the_default_channel_returns() {
-        let config = zenoh_args::ZenohArgs::loopback(None, None).to_config().unwrap();
+        let config = zenoh_args::ZenohArgs::loopback(None, None)
+            .to_config()
+            .unwrap();
         let session = zenoh::open(config).wait().unwrap();
         let _queryable = session
             .declare_queryable("test/**")
@@ -96,7 +98,9 @@ mod tests {
             let n = std::iter::from_fn(|| replies.recv().ok()).count();
             let _ = tx.send(n);
         });
-        let n = rx.recv_timeout(Duration::from_secs(20)).expect("the get returned");
+        let n = rx
+            .recv_timeout(Duration::from_secs(20))
+            .expect("the get returned");
         assert_eq!(n, 1000);
     }
 }
