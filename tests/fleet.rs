@@ -888,14 +888,6 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
         "the cut daemon: {} cuts seen, {} streams superseded, {} owned at the end",
         me.cuts, me.superseded, me.owned_streams
     );
-    let sum = |f: fn(&kfml::service::stream::FleetStatus) -> u64| -> u64 {
-        settled.iter().filter_map(|s| s.fleet.as_ref()).map(f).sum()
-    };
-    eprintln!(
-        "cache gets tried again: {}, takeovers without the whole cache: {}",
-        sum(|f| f.recover_retries),
-        sum(|f| f.recover_timeouts)
-    );
     assert!(
         me.cuts + me.superseded >= 1,
         "the cut daemon did not learn of its cut"

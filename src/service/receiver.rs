@@ -36,9 +36,6 @@ use crate::ros2::msgs::{from_cdr, JointState};
 /// `refused_streams` stops growing while `refused_samples` still counts.
 pub const MAX_REFUSED_IDS: usize = 200_000;
 
-/// How many timeouts (`recover_timeout_ms`) a takeover tries a cache get that timed out.
-const RECOVER_ATTEMPTS: u32 = 3;
-
 /// How long a takeover of a stream whose owner vanished (no hand-over) waits, in case the owner
 /// comes back: a link that drops and reconnects within it moves no stream.
 const LEAVE_GRACE: Duration = Duration::from_millis(300);
@@ -405,7 +402,6 @@ impl Receiver {
             id.to_string(),
         );
         let permits = f.fetches.clone();
-        let registry = self.registry.clone();
         // A learnt baseline this daemon has no copy of (it joined after it was learnt) comes
         // from the fleet with the checkpoint.
         let baseline_wanted = (self.config.estimator.baseline != BaselineChoice::Nominal
@@ -491,28 +487,15 @@ impl Receiver {
             let _permit = permits.acquire().await;
             let queued = started.elapsed();
             let mut rec = recover(&session, &prefix, &id, checkpoint.clone(), timeout).await;
-            loop {
-                // A stream with a checkpoint has cached samples: none means the get found no
-                // route (this daemon's link is down for the moment); tried again for one
-                // timeout. A get that timed out (the publisher and the router busy answering,
-                // as behind a daemon back from a cut, whose subscribers recover every stream's
-                // missed samples) is tried again for longer: the cache holds far more than
-                // that, and a later takeover beats measurements without an estimate.
-                let elapsed = started.elapsed();
-                let no_route = rec.checkpoint.is_some() && rec.measurements.is_empty();
-                if !(no_route && elapsed < timeout
-                    || !rec.complete && elapsed < timeout * RECOVER_ATTEMPTS)
-                {
-                    break;
-                }
-                if !rec.complete {
-                    registry
-                        .fleet
-                        .recover_retries
-                        .fetch_add(1, Ordering::Relaxed);
-                }
+            // A stream with a checkpoint has cached samples: none means the get found no route
+            // (this daemon's link is down for the moment); retry until the timeout.
+            while rec.checkpoint.is_some()
+                && rec.measurements.is_empty()
+                && started.elapsed() < timeout
+            {
                 tokio::time::sleep(Duration::from_millis(100)).await;
                 rec = recover(&session, &prefix, &id, checkpoint.clone(), timeout).await;
+                rec.complete &= started.elapsed() < timeout;
             }
             if rec.checkpoint.is_some() && rec.measurements.is_empty() {
                 rec.complete = false;

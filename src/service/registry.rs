@@ -44,8 +44,6 @@ pub(super) struct FleetCounters {
     pub(super) handed_over: AtomicU64,
     /// Takeovers whose cache gets timed out.
     pub(super) recover_timeouts: AtomicU64,
-    /// Takeover cache gets that timed out and were tried again.
-    pub(super) recover_retries: AtomicU64,
     /// Times the daemon was cut off (its session lost every link).
     pub(super) cuts: AtomicU64,
     /// Streams found estimated by another daemon meanwhile (a higher epoch), taken over again.
@@ -64,7 +62,6 @@ impl FleetCounters {
             recovered_samples: self.recovered_samples.load(Ordering::Relaxed),
             handed_over: self.handed_over.load(Ordering::Relaxed),
             recover_timeouts: self.recover_timeouts.load(Ordering::Relaxed),
-            recover_retries: self.recover_retries.load(Ordering::Relaxed),
             cuts: self.cuts.load(Ordering::Relaxed),
             superseded: self.superseded.load(Ordering::Relaxed),
         })

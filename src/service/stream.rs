@@ -164,10 +164,6 @@ pub struct FleetStatus {
     /// Takeovers whose cache gets timed out (samples may be missing).
     #[serde(default)]
     pub recover_timeouts: u64,
-    /// Takeover cache gets that timed out and were tried again (up to three timeouts in all)
-    /// before the takeover gave up on the cache.
-    #[serde(default)]
-    pub recover_retries: u64,
     /// Times this daemon was cut off from the fleet (no link to any router or peer: it gave
     /// its streams up and took its share back once the link was back).
     #[serde(default)]
