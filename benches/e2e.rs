@@ -42,11 +42,11 @@
 //! latency from an estimate's `put` to its arrival in each push channel. `--client`: the
 //! dashboard in Zenoh client mode, connecting to this process.
 //!
-//! `fleet [--daemons 1,2,3] [--streams 200,300,…] [--kills 10]`: the capacity run (staggered)
+//! `fleet [--daemons 1,2,3] [--streams 200,300,…] [--kills 10] [--every 6]`: the capacity run (staggered)
 //! against a fleet of N `kfml serve --fleet`, clients of a zenohd router (`KFML_ZENOHD`, else
 //! where `.ci/run` installs it) with `config/fleet-zenohd.json5`, the publisher a client with
 //! its AdvancedPublisher cache (200); every K of the list runs. Then 3 daemons and 300 streams
-//! with a SIGKILL every 6 s (the killed daemon restarted at once): the takeover time of every
+//! with a SIGKILL every 6 s (`--every`; the killed daemon restarted at once): the takeover time of every
 //! stream of every kill, from the kill to its first estimate by another daemon, and the
 //! measurements left without an estimate.
 //!
@@ -865,8 +865,9 @@ fn main() {
                     capacity(&ks, seconds.unwrap_or(15.0), true, Setup::Fleet(n)).await;
                 }
                 let kills = flag("--kills").map_or(10, |s| s.parse().expect("--kills N"));
+                let every = flag("--every").map_or(6.0, |s| s.parse().expect("--every S"));
                 if kills > 0 {
-                    fleet_kills(kills).await;
+                    fleet_kills(kills, every).await;
                 }
             }
             Some("dashboard") => {
@@ -1211,13 +1212,12 @@ struct OwnedHead {
     fit: Option<FitHead>,
 }
 
-/// `kills` SIGKILLs in a fleet of 3 daemons carrying 300 streams (each killed daemon restarted
-/// at once, the next kill once the fleet is 3 again): per kill, the time from the kill to the
+/// `kills` SIGKILLs, `every` seconds apart, in a fleet of 3 daemons carrying 300 streams (each
+/// killed daemon restarted at once, the next kill once the fleet is 3 again): per kill, the time from the kill to the
 /// first estimate of each of the dead daemon's streams by another daemon, whether that estimate
 /// was fitted, and over the run every stream's `seq` checked for gaps.
-async fn fleet_kills(kills: usize) {
+async fn fleet_kills(kills: usize, every: f64) {
     const STREAMS: usize = 300;
-    let every = 6.0;
     let seconds = 10.0 + every * kills as f64;
     let scen = scenario_file(seconds);
     let port = free_local_port().unwrap();

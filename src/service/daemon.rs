@@ -575,6 +575,7 @@ async fn start_fleet(
     // that learnt them may leave before this one takes their streams).
     match session
         .get(keys.all("baseline"))
+        .with(kfml_io::replies())
         .timeout(fc.recover_timeout)
         .await
     {
