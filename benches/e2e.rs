@@ -51,7 +51,8 @@
 //! measurements left without an estimate.
 //!
 //! `KFML_E2E_DAEMON_ARGS` adds flags to every daemon started (to compare settings, e.g.
-//! `KFML_E2E_DAEMON_ARGS="--search-defer-ms 20"`).
+//! `KFML_E2E_DAEMON_ARGS="--search-defer-ms 20"`), `KFML_E2E_DAEMON_LOG` sets their `RUST_LOG`
+//! (`warn` by default; `warn,kfml::service::receiver=info` logs every takeover).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -104,7 +105,10 @@ fn spawn_serve(args: &[&str], max_streams: usize) -> Child {
                 .unwrap_or_default()
                 .split_whitespace(),
         )
-        .env("RUST_LOG", "warn")
+        .env(
+            "RUST_LOG",
+            std::env::var("KFML_E2E_DAEMON_LOG").unwrap_or_else(|_| "warn".into()),
+        )
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
         .spawn()
