@@ -25,9 +25,9 @@ const STREAMS: usize = 300;
 /// Samples per stream (case a: 31.4 s of data at 10 Hz).
 const SAMPLES: usize = 315;
 /// The publisher's pace, × real time: half the case's 10 Hz, 62.8 s of run. At full pace the
-/// 300 streams, the three daemons and the router used 1.8 of the two cores, and a slower host
-/// fell behind the samples (a takeover then looks seconds long, and estimates went missing).
-/// `KFML_FLEET_SPEED` sets another pace.
+/// 300 streams, the three daemons and the router took nearly both cores, and a slower host fell
+/// behind the samples: takeovers looked seconds long and estimates went missing (the README's
+/// *fleet tests on a slower host*). `KFML_FLEET_SPEED` sets another pace.
 const SPEED: &str = "0.5";
 
 #[derive(Debug, Clone, Deserialize)]
@@ -275,7 +275,7 @@ const HAND_OVER_S: f64 = 4.0;
 
 /// Per stream: `seq` contiguous 0 … SAMPLES−1 with one `t` each, a duplicate only with another
 /// owner or epoch, and one owner for every estimate that arrived `HAND_OVER_S` after the set
-/// settled at `settled` (at least 2 s of them). Returns the number of duplicates.
+/// settled at `settled` (at least 20 of them). Returns the number of duplicates.
 fn check_streams(by_stream: &HashMap<String, Vec<Arrival>>, settled: Instant) -> usize {
     let from = settled + Duration::from_secs_f64(HAND_OVER_S);
     let mut duplicates = 0;
@@ -335,7 +335,7 @@ fn check_streams(by_stream: &HashMap<String, Vec<Arrival>>, settled: Instant) ->
                 &relearning[..relearning.len().min(5)]
             ));
         }
-        // Settled: one owner once the hand-overs are done, over at least 2 s of samples.
+        // Settled: one owner once the hand-overs are done, over at least 20 estimates.
         let late: Vec<&Arrival> = list.iter().filter(|a| a.at >= from).collect();
         assert!(
             late.len() >= 20,
@@ -760,9 +760,9 @@ async fn a_fleet_restarted_at_once_goes_on_from_the_routers_storage() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_daemon_cut_off_and_back_leaves_no_gap() {
     let router_cfg = repo("config/fleet-zenohd.json5").display().to_string();
-    // 2 s of lease, the 1 s linger, the 0.3 s grace and the takeover itself: 3.5-4.3 s max
-    // here, 5.1 s with two busy loops beside the test; a loaded host's margin. Zenoh's 10 s
-    // linger (the regression this guards against) took 11.7 s.
+    // 2 s of lease, the 1 s linger, the 0.3 s grace and the takeover itself, and a loaded
+    // host's margin (the README's runs); well under what Zenoh's 10 s TCP linger, the
+    // regression this guards against, takes.
     cut_and_back(&router_cfg, 8.0, 7.0).await;
 }
 
@@ -781,8 +781,8 @@ async fn a_daemon_that_missed_its_cut_rejoins_without_a_gap() {
                  block: { wait_before_close: 1000000 } } } } } } }"#,
     )
     .unwrap();
-    // Measured 5.2-6.2 s median, 5.4-6.8 s max (with two busy loops beside the test too): this
-    // router is slower to drop a silent client.
+    // This router is slower to drop a silent client (the README's runs), and a loaded host's
+    // margin.
     cut_and_back(&cfg.display().to_string(), 5.0, 10.0).await;
 }
 
