@@ -450,6 +450,7 @@ pub fn search(
             let from = restart
                 .warm
                 .and_then(|w| w.hypotheses.iter().find(|h| &h.changed == set))
+                .filter(|h| h.after.len() == k)
                 .map_or(start, |h| h.after.as_slice());
             set.iter()
                 .map(|&i| domains[i].to_unconstrained(from[i]))
@@ -466,7 +467,12 @@ pub fn search(
             .max(first + 1);
     }
     let mut profiles: Vec<Vec<f64>> = vec![Vec::with_capacity(last - first); sets.len()];
-    let mut bests: Vec<(f64, usize, Vec<f64>)> = vec![(f64::INFINITY, first, vec![]); sets.len()];
+    // A set whose fits all fail (NaN or infinite at every onset) keeps the before point as its
+    // after values: its hypothesis then has an infinite NLL and is never preferred, and a warm
+    // restart from it has values for every parameter (an empty one panicked in a daemon, for
+    // every window of that stream).
+    let mut bests: Vec<(f64, usize, Vec<f64>)> =
+        vec![(f64::INFINITY, first, before.to_vec()); sets.len()];
     for j in first..last {
         let (sub, prior_j) = after_part(span, &ws.trace, j, m, r);
         for (h, set) in sets.iter().enumerate() {
@@ -1084,6 +1090,48 @@ mod tests {
     /// The best hypothesis's standardised innovations: one per window sample and output, the
     /// same as [`split_standardised`] gives, and unit-variance-like where the constant before
     /// point is not.
+    /// A warm restart from a search whose hypotheses have no after values (a set whose fits
+    /// all failed, before they kept the before point) starts those sets cold: the same result
+    /// as a cold search, not an index out of bounds (which a daemon hit on every window of one
+    /// stream).
+    #[test]
+    fn a_warm_restart_without_after_values_starts_cold() {
+        let model = robot();
+        let data = simulate(&model, &scenario(r#"{"theta": 0.8}"#), 3).unwrap();
+        let w = Window::new(&model, &data, 130);
+        let mut lik = WindowLikelihood::new(&model);
+        let cfg = IsolateConfig::default();
+        let go = |lik: &mut WindowLikelihood, restart: Restart<'_>| {
+            search(
+                &model,
+                lik,
+                &w.prior,
+                w.span(),
+                &[1.0, 1.0],
+                &w.p_hat,
+                restart,
+                &cfg,
+                &mut Workspace::default(),
+            )
+            .unwrap()
+        };
+        let cold = go(&mut lik, Restart::default());
+        assert!(cold.hypotheses.iter().all(|h| h.after.len() == 2));
+        let mut broken = cold.clone();
+        for h in &mut broken.hypotheses {
+            h.after.clear();
+        }
+        let warm = go(
+            &mut lik,
+            Restart {
+                onsets: None,
+                warm: Some(&broken),
+            },
+        );
+        assert_eq!(warm.hypotheses, cold.hypotheses);
+        assert_eq!((warm.best, warm.decided), (cold.best, cold.decided));
+    }
+
     #[test]
     fn the_best_split_fit_has_white_standardised_innovations() {
         let model = robot();
