@@ -1087,18 +1087,21 @@ mod tests {
         }
     }
 
-    /// The best hypothesis's standardised innovations: one per window sample and output, the
-    /// same as [`split_standardised`] gives, and unit-variance-like where the constant before
-    /// point is not.
+    /// The window ending 1.0 s after a θ-only change (θ 1 → 0.8 at 12 s, seed 3).
+    fn theta_fault_window() -> (Model, Window) {
+        let model = robot();
+        let data = simulate(&model, &scenario(r#"{"theta": 0.8}"#), 3).unwrap();
+        let w = Window::new(&model, &data, 130);
+        (model, w)
+    }
+
     /// A warm restart from a search whose hypotheses have no after values (a set whose fits
     /// all failed, before they kept the before point) starts those sets cold: the same result
     /// as a cold search, not an index out of bounds (which a daemon hit on every window of one
     /// stream).
     #[test]
     fn a_warm_restart_without_after_values_starts_cold() {
-        let model = robot();
-        let data = simulate(&model, &scenario(r#"{"theta": 0.8}"#), 3).unwrap();
-        let w = Window::new(&model, &data, 130);
+        let (model, w) = theta_fault_window();
         let mut lik = WindowLikelihood::new(&model);
         let cfg = IsolateConfig::default();
         let go = |lik: &mut WindowLikelihood, restart: Restart<'_>| {
@@ -1132,11 +1135,12 @@ mod tests {
         assert_eq!((warm.best, warm.decided), (cold.best, cold.decided));
     }
 
+    /// The best hypothesis's standardised innovations: one per window sample and output, the
+    /// same as [`split_standardised`] gives, and unit-variance-like where the constant before
+    /// point is not.
     #[test]
     fn the_best_split_fit_has_white_standardised_innovations() {
-        let model = robot();
-        let data = simulate(&model, &scenario(r#"{"theta": 0.8}"#), 3).unwrap();
-        let w = Window::new(&model, &data, 130);
+        let (model, w) = theta_fault_window();
         let mut lik = WindowLikelihood::new(&model);
         let mut ws = Workspace::default();
         let cfg = IsolateConfig::default();
