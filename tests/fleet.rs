@@ -452,6 +452,21 @@ impl Drop for Netns {
 /// Writes the daemons' logs under the target directory when dropped (a failure's post-mortem).
 struct LogDump(Mutex<Vec<Arc<Mutex<String>>>>);
 
+impl LogDump {
+    /// The logs of `daemons`.
+    fn of(daemons: &[DaemonProc]) -> LogDump {
+        LogDump(Mutex::new(
+            daemons.iter().map(|d| d.stderr.clone()).collect(),
+        ))
+    }
+
+    /// Adds the logs of `daemons`, started later.
+    fn add(&self, daemons: &[DaemonProc]) {
+        let mut logs = self.0.lock().unwrap();
+        logs.extend(daemons.iter().map(|d| d.stderr.clone()));
+    }
+}
+
 impl Drop for LogDump {
     fn drop(&mut self) {
         let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("fleet");
@@ -477,9 +492,7 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
     let _router = Router::start(&bin, port);
     wait_listening(port).await;
     let mut daemons = vec![daemon(port), daemon(port), daemon(port)];
-    let dump = LogDump(Mutex::new(
-        daemons.iter().map(|d| d.stderr.clone()).collect(),
-    ));
+    let dump = LogDump::of(&daemons);
     let watcher = open_mode("client", Some(port), None).await;
     wait_members(&watcher, 3).await;
     let zids: Vec<String> = {
@@ -511,7 +524,7 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
     // 2. Start it again 12 s in: a new member, which takes its share back.
     tokio::time::sleep_until(at(12.0).into()).await;
     let _retired = std::mem::replace(&mut daemons[0], daemon(port));
-    dump.0.lock().unwrap().push(daemons[0].stderr.clone());
+    dump.add(&daemons[0..=0]);
     wait_members(&watcher, 3).await;
 
     // 3. SIGTERM the second daemon 20 s in: a clean hand-over.
@@ -529,14 +542,14 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
     //    run has been replaced once. Early enough for the set to settle well before the run
     //    ends (62.8 s), on a loaded host too.
     let mut old = vec![std::mem::replace(&mut daemons[1], daemon(port))];
-    dump.0.lock().unwrap().push(daemons[1].stderr.clone());
+    dump.add(&daemons[1..=1]);
     wait_members(&watcher, 3).await;
     tokio::time::sleep_until(at(24.0).into()).await;
     daemons[2].sigterm();
     exits_cleanly(&mut daemons[2]);
     wait_members(&watcher, 2).await;
     old.push(std::mem::replace(&mut daemons[2], daemon(port)));
-    dump.0.lock().unwrap().push(daemons[2].stderr.clone());
+    dump.add(&daemons[2..=2]);
     wait_members(&watcher, 3).await;
     let settled_at = Instant::now();
     eprintln!(
@@ -628,9 +641,7 @@ async fn a_fleet_restarted_at_once_goes_on_from_the_routers_storage() {
     );
     wait_listening(port).await;
     let mut daemons = vec![daemon(port), daemon(port)];
-    let dump = LogDump(Mutex::new(
-        daemons.iter().map(|d| d.stderr.clone()).collect(),
-    ));
+    let dump = LogDump::of(&daemons);
     let watcher = open_mode("client", Some(port), None).await;
     wait_members(&watcher, 2).await;
     let (_sub, got) = watch_estimates(&watcher).await;
@@ -683,10 +694,7 @@ async fn a_fleet_restarted_at_once_goes_on_from_the_routers_storage() {
     assert!(baselines >= learnt.len(), "baselines stored: {baselines}");
     let restart_at = Instant::now();
     let mut fresh = vec![daemon(port), daemon(port)];
-    dump.0
-        .lock()
-        .unwrap()
-        .extend(fresh.iter().map(|d| d.stderr.clone()));
+    dump.add(&fresh);
     wait_members(&watcher, 2).await;
     let settled = Instant::now();
 
@@ -818,9 +826,7 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
             &far_args.iter().map(String::as_str).collect::<Vec<_>>(),
         ),
     ];
-    let _dump = LogDump(Mutex::new(
-        daemons.iter().map(|d| d.stderr.clone()).collect(),
-    ));
+    let _dump = LogDump::of(&daemons);
     let watcher = open_mode("client", Some(port), None).await;
     wait_members(&watcher, 3).await;
 
