@@ -47,7 +47,7 @@
 //!   and from which the baselines are reloaded at start (default null: not stored);
 //! - `fleet` — share the streams with every other `kfml serve` on the prefix ([`FleetFile`]:
 //!   `enabled`, default false, the daemon owning every stream; `checkpoint_every`,
-//!   `recover_timeout_ms`);
+//!   `recover_timeout_ms`, `join_wait_ms`);
 //! - `estimator` — the estimator settings, [`EstimatorSettings`]: the keys are its fields and
 //!   are also the estimator flags (`alpha_name`, `--alpha-name`); unset keys keep
 //!   [`EstimatorConfig::default`] (the README's configuration table lists the defaults, and
@@ -90,6 +90,9 @@ pub const DEFAULT_CHECKPOINT_EVERY: u64 = 10;
 /// Default `fleet.recover_timeout_ms`: how long a takeover waits for the checkpoint and the
 /// publisher's cache.
 pub const DEFAULT_RECOVER_TIMEOUT_MS: u64 = 2000;
+/// Default `fleet.join_wait_ms`: the longest a daemon that finds a fleet running holds its
+/// token back while the samples it keeps of its future streams grow to a span.
+pub const DEFAULT_JOIN_WAIT_MS: u64 = 30_000;
 /// Default `time_reset_s`.
 pub const DEFAULT_TIME_RESET_S: f64 = 1.0;
 
@@ -179,6 +182,8 @@ pub struct FleetFile {
     pub checkpoint_every: Option<u64>,
     /// How long a takeover waits for the checkpoint and the publisher's cache, ms.
     pub recover_timeout_ms: Option<u64>,
+    /// The longest a daemon joining a running fleet holds its token back, ms (0: at once).
+    pub join_wait_ms: Option<u64>,
 }
 
 /// Fleet mode, resolved: membership by liveliness tokens, ownership by rendezvous hashing,
@@ -189,6 +194,8 @@ pub struct FleetConfig {
     pub checkpoint_every: u64,
     /// How long a takeover waits for the checkpoint and the publisher's cache.
     pub recover_timeout: Duration,
+    /// The longest a daemon joining a running fleet holds its token back.
+    pub join_wait: Duration,
 }
 
 impl Default for FleetConfig {
@@ -196,6 +203,7 @@ impl Default for FleetConfig {
         FleetConfig {
             checkpoint_every: DEFAULT_CHECKPOINT_EVERY,
             recover_timeout: Duration::from_millis(DEFAULT_RECOVER_TIMEOUT_MS),
+            join_wait: Duration::from_millis(DEFAULT_JOIN_WAIT_MS),
         }
     }
 }
@@ -482,6 +490,9 @@ impl ServeConfig {
             }
             if let Some(v) = f.recover_timeout_ms {
                 fleet.recover_timeout = Duration::from_millis(v);
+            }
+            if let Some(v) = f.join_wait_ms {
+                fleet.join_wait = Duration::from_millis(v);
             }
             c.fleet = Some(fleet);
         }

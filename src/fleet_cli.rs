@@ -99,7 +99,12 @@ pub fn table(daemons: &[DaemonStatus]) -> String {
             "{:<34} {:>9.1} {:>8} {:>8} {:>10} {:>10} {:>10} {:>8} {:>5} {:>10}\n",
             d.zid,
             d.uptime_s,
-            f.map_or("-".to_string(), |f| f.members.len().to_string()),
+            // A daemon holding its token back is not a member yet.
+            f.map_or("-".to_string(), |f| if f.joining {
+                "joining".to_string()
+            } else {
+                f.members.len().to_string()
+            }),
             d.daemon.streams,
             f.map_or(0, |f| f.not_owned_samples),
             f.map_or(0, |f| f.takeovers),

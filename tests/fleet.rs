@@ -22,9 +22,9 @@ use common::*;
 
 /// Streams of the run.
 const STREAMS: usize = 300;
-/// Samples per stream (case a: 31.4 s of data at 10 Hz).
-const SAMPLES: usize = 315;
-/// The publisher's pace, × real time: half the case's 10 Hz, 62.8 s of run. At full pace the
+/// Case a's length: 31.4 s of data at 10 Hz, 315 samples per stream.
+const CASE_A_S: f64 = 31.4;
+/// The publisher's pace, × real time: half the case's 10 Hz (case a: 62.8 s of run). At full pace the
 /// 300 streams, the three daemons and the router took nearly both cores, and a slower host fell
 /// behind the samples: takeovers looked seconds long and estimates went missing (the README's
 /// *fleet tests on a slower host*). `KFML_FLEET_SPEED` sets another pace.
@@ -103,12 +103,33 @@ async fn watch_estimates(
     (sub, got)
 }
 
-/// Starts `sim-publisher --streams 300 --stagger --speed 0.5` (case a, 62.8 s at 5 Hz) through the router
-/// on `port`; returns it once the first estimates came, with that moment (the run's clock).
-async fn start_run(port: u16, got: &Mutex<Vec<Arrival>>) -> (std::process::Child, Instant) {
+/// Case a's scenario (the fault at 10 s) lasting `seconds` of data, as a file.
+fn case_a(seconds: f64) -> PathBuf {
+    let text = std::fs::read_to_string(repo("config/scenarios/case-a.json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["duration"] = serde_json::json!(seconds);
+    v["model"] = serde_json::json!(repo("config/models/robot-joint.json"));
+    let path = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("fleet-case-a-{seconds}.json"));
+    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    path
+}
+
+/// The samples per stream of a run of `seconds` of data at 10 Hz.
+fn samples(seconds: f64) -> usize {
+    (seconds * 10.0).round() as usize + 1
+}
+
+/// Starts `sim-publisher --streams 300 --stagger --speed 0.5` (case a lasting `seconds` of data,
+/// twice as long at 5 Hz) through the router on `port`; returns it once the first estimates
+/// came, with that moment (the run's clock).
+async fn start_run(
+    port: u16,
+    got: &Mutex<Vec<Arrival>>,
+    seconds: f64,
+) -> (std::process::Child, Instant) {
     let sim = Command::new(sim_publisher_bin())
         .arg("--scenario")
-        .arg(repo("config/scenarios/case-a.json"))
+        .arg(case_a(seconds))
         .args([
             "--streams",
             &STREAMS.to_string(),
@@ -148,7 +169,7 @@ async fn end_run(
         String::from_utf8_lossy(&out.stderr)
     );
     let mut last = (got.lock().unwrap().len(), Instant::now());
-    while last.1.elapsed() < Duration::from_secs(2) && t0.elapsed() < Duration::from_secs(150) {
+    while last.1.elapsed() < Duration::from_secs(2) && t0.elapsed() < Duration::from_secs(200) {
         tokio::time::sleep(Duration::from_millis(200)).await;
         let n = got.lock().unwrap().len();
         if n != last.0 {
@@ -222,7 +243,7 @@ async fn wait_members(session: &zenoh::Session, n: usize) {
             return;
         }
         assert!(
-            start.elapsed() < Duration::from_secs(20),
+            start.elapsed() < Duration::from_secs(40),
             "the fleet did not settle at {n}: {:?}",
             st.iter()
                 .map(|s| s.fleet.as_ref().map(|f| f.members.len()))
@@ -273,10 +294,14 @@ fn summary(name: &str, t: &[(f64, bool)]) -> (f64, f64) {
 /// final checkpoint (up to 1.5 s after a cut) and its replay.
 const HAND_OVER_S: f64 = 4.0;
 
-/// Per stream: `seq` contiguous 0 … SAMPLES−1 with one `t` each, a duplicate only with another
+/// Per stream: `seq` contiguous 0 … `samples`−1 with one `t` each, a duplicate only with another
 /// owner or epoch, and one owner for every estimate that arrived `HAND_OVER_S` after the set
 /// settled at `settled` (at least 20 of them). Returns the number of duplicates.
-fn check_streams(by_stream: &HashMap<String, Vec<Arrival>>, settled: Instant) -> usize {
+fn check_streams(
+    by_stream: &HashMap<String, Vec<Arrival>>,
+    settled: Instant,
+    samples: usize,
+) -> usize {
     let from = settled + Duration::from_secs_f64(HAND_OVER_S);
     let mut duplicates = 0;
     let mut missing = vec![];
@@ -285,9 +310,9 @@ fn check_streams(by_stream: &HashMap<String, Vec<Arrival>>, settled: Instant) ->
         for a in list {
             by_seq.entry(a.e.seq).or_default().push(&a.e);
         }
-        // seq contiguous 0 … SAMPLES−1, one measurement each.
+        // seq contiguous 0 … samples−1, one measurement each.
         let seqs: Vec<u64> = by_seq.keys().copied().collect();
-        if seqs != (0..SAMPLES as u64).collect::<Vec<_>>() {
+        if seqs != (0..samples as u64).collect::<Vec<_>>() {
             missing.push(format!(
                 "{stream}: {} seqs, first {:?}, last {:?}, gaps {:?}",
                 seqs.len(),
@@ -481,6 +506,39 @@ impl Drop for LogDump {
 /// One test at a time: each loads the two cores with four Zenoh processes and 300 streams.
 static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
+/// The main test's data: case a lengthened to 45 s (90 s of run at half pace), since each of the
+/// three daemons that join the running fleet holds its token back ≈ 13 s at 5 Hz (until it kept
+/// a span of its future streams' samples), and the set must settle well before the run ends.
+const ROLLING_S: f64 = 45.0;
+
+/// Waits for the daemon just started to show itself joining (its status `fleet.joining`, the
+/// token held back), then for the set of `n` to settle; how long it held, from `started`.
+async fn wait_joined(session: &zenoh::Session, n: usize, started: Instant) -> f64 {
+    loop {
+        let st = statuses(session).await;
+        if st
+            .iter()
+            .any(|s| s.fleet.as_ref().is_some_and(|f| f.joining))
+        {
+            break;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "the new daemon never showed itself joining"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    wait_members(session, n).await;
+    let held = started.elapsed().as_secs_f64();
+    eprintln!("a daemon joined the running fleet {held:.1} s after its start");
+    held
+}
+
+/// Three daemons with 300 streams: a SIGKILL and the killed daemon started again, then a rolling
+/// restart by SIGTERM. Every measurement has an estimate, `seq` is contiguous, duplicates are
+/// marked by epoch, one owner per stream once the set settled; the takeovers after the kill and
+/// the SIGTERM are fitted and within bounds, and the daemons that joined took their streams from
+/// the samples they kept, not from the publisher's cache.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm() {
     let _one = ONE_AT_A_TIME.lock().await;
@@ -507,7 +565,7 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
 
     let (_sub, got) = watch_estimates(&watcher).await;
 
-    let (sim, t0) = start_run(port, &got).await;
+    let (sim, t0) = start_run(port, &got, ROLLING_S).await;
     let at = |s: f64| t0 + Duration::from_secs_f64(s);
 
     // 1. SIGKILL the first daemon 6 s in.
@@ -521,11 +579,13 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
     let killed = gone(&before_kill, &after_kill);
     assert!(zids.contains(&killed));
 
-    // 2. Start it again 12 s in: a new member, which takes its share back.
+    // 2. Start it again 12 s in: a new member, which holds its token back until it kept a span
+    //    of the streams it will own, then takes its share back from those.
     tokio::time::sleep_until(at(12.0).into()).await;
+    let started = Instant::now();
     let _retired = std::mem::replace(&mut daemons[0], daemon(port));
     dump.add(&daemons[0..=0]);
-    wait_members(&watcher, 3).await;
+    let mut held = vec![wait_joined(&watcher, 3, started).await];
 
     // 3. SIGTERM the second daemon 20 s in: a clean hand-over.
     tokio::time::sleep_until(at(20.0).into()).await;
@@ -540,17 +600,19 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
     // 4. The rest of a rolling restart: the SIGTERMed daemon's replacement joins, then the
     //    last original daemon is SIGTERMed and replaced, one at a time; every daemon of the
     //    run has been replaced once. Early enough for the set to settle well before the run
-    //    ends (62.8 s), on a loaded host too.
+    //    ends (90 s), on a loaded host too.
+    let started = Instant::now();
     let mut old = vec![std::mem::replace(&mut daemons[1], daemon(port))];
     dump.add(&daemons[1..=1]);
-    wait_members(&watcher, 3).await;
+    held.push(wait_joined(&watcher, 3, started).await);
     tokio::time::sleep_until(at(24.0).into()).await;
     daemons[2].sigterm();
     exits_cleanly(&mut daemons[2]);
     wait_members(&watcher, 2).await;
+    let started = Instant::now();
     old.push(std::mem::replace(&mut daemons[2], daemon(port)));
     dump.add(&daemons[2..=2]);
-    wait_members(&watcher, 3).await;
+    held.push(wait_joined(&watcher, 3, started).await);
     let settled_at = Instant::now();
     eprintln!(
         "the set settled {:.1} s into the run",
@@ -578,7 +640,7 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
         "kfml fleet status: {table}"
     );
 
-    let duplicates = check_streams(&by_stream, settled_at);
+    let duplicates = check_streams(&by_stream, settled_at, samples(ROLLING_S));
     eprintln!("duplicates (marked by epoch): {duplicates}");
 
     let kill = takeovers(&by_stream, &killed, kill_at);
@@ -615,7 +677,24 @@ async fn three_daemons_share_300_streams_through_a_kill_a_restart_and_a_sigterm(
         .iter()
         .map(|s| s.fleet.as_ref().map_or(0, |f| f.recovered_samples))
         .sum();
-    eprintln!("samples fetched from the publishers' caches by the live daemons: {recovered}");
+    let kept: u64 = settled
+        .iter()
+        .map(|s| s.fleet.as_ref().map_or(0, |f| f.kept_takeovers))
+        .sum();
+    eprintln!(
+        "samples fetched from the publishers' caches by the live daemons: {recovered}; \
+         takeovers from the samples they kept: {kept}; the joins held {held:.1?} s"
+    );
+    // Every daemon of the settled set joined a running fleet, and took its streams over from
+    // the samples it kept (a joining daemon holds its token back until it has them), both at
+    // its join and when the daemons after it left: nothing from the caches. A takeover that
+    // fell back on the cache would fetch ≈ 2 × 110 samples; a few may on a loaded host (a
+    // final checkpoint later than the 1.5 s grace).
+    let span_fetch = 2 * (30 + 30 + 2 * 10 + 30) as u64;
+    assert!(
+        recovered <= 3 * span_fetch,
+        "the joined daemons fetched {recovered} samples from the caches"
+    );
     drop(daemons);
 }
 
@@ -645,7 +724,7 @@ async fn a_fleet_restarted_at_once_goes_on_from_the_routers_storage() {
     let watcher = open_mode("client", Some(port), None).await;
     wait_members(&watcher, 2).await;
     let (_sub, got) = watch_estimates(&watcher).await;
-    let (sim, t0) = start_run(port, &got).await;
+    let (sim, t0) = start_run(port, &got, CASE_A_S).await;
 
     tokio::time::sleep_until((t0 + Duration::from_secs(10)).into()).await;
     for d in &daemons {
@@ -699,7 +778,7 @@ async fn a_fleet_restarted_at_once_goes_on_from_the_routers_storage() {
     let settled = Instant::now();
 
     let by_stream = end_run(sim, &got, t0).await;
-    let duplicates = check_streams(&by_stream, settled);
+    let duplicates = check_streams(&by_stream, settled, samples(CASE_A_S));
     // The new daemons go on where the old ones stopped: their first estimate of each stream is
     // the one after the last published before the stop (without the storage they would start
     // the streams over at seq 0).
@@ -831,7 +910,7 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
     wait_members(&watcher, 3).await;
 
     let (_sub, got) = watch_estimates(&watcher).await;
-    let (sim, t0) = start_run(port, &got).await;
+    let (sim, t0) = start_run(port, &got, CASE_A_S).await;
     let at = |s: f64| t0 + Duration::from_secs_f64(s);
 
     tokio::time::sleep_until(at(6.0).into()).await;
@@ -853,7 +932,7 @@ async fn cut_and_back(router_cfg: &str, down_s: f64, takeover_s: f64) {
 
     let by_stream = end_run(sim, &got, t0).await;
     let settled = statuses(&watcher).await;
-    let duplicates = check_streams(&by_stream, rejoined);
+    let duplicates = check_streams(&by_stream, rejoined, samples(CASE_A_S));
     eprintln!("duplicates (marked by epoch): {duplicates}");
 
     let taken = takeovers(&by_stream, &cut, cut_at);

@@ -34,6 +34,10 @@ use zenoh_ext::{AdvancedSubscriberBuilderExt, RecoveryConfig};
 /// How often fleet mode checks that the session still has a link.
 const LINK_POLL: Duration = Duration::from_millis(100);
 
+/// The shortest hold of a daemon joining a running fleet: long enough to see a sample of
+/// every stream (at 1 Hz or faster).
+const JOIN_LOOK: Duration = Duration::from_millis(1100);
+
 /// Takeover fetches (checkpoint and cache gets of one stream) run at once.
 const FETCHES_AT_ONCE: usize = 8;
 
@@ -70,7 +74,9 @@ pub struct Daemon {
 
 /// What fleet mode declares: the token, the watch on the other tokens, the checkpoints.
 pub(super) struct FleetParts {
-    token: zenoh::liveliness::LivelinessToken,
+    /// The daemon's token once declared: at once, or after the hold of a daemon joining a
+    /// running fleet ([`join_when_ready`]).
+    token: tokio::task::JoinHandle<Option<zenoh::liveliness::LivelinessToken>>,
     /// The watch on the daemons' tokens (kept declared).
     members: zenoh::pubsub::Subscriber<()>,
     /// The checkpoint replica's subscriber (kept declared).
@@ -380,6 +386,15 @@ impl Daemon {
                 error!("fits still running {ABORT_GRACE:?} past the drain timeout; leaving them");
             }
         }
+        // A daemon still holding its token back owns nothing: it just stops.
+        let fleet_token = match fleet_token {
+            Some(t) if t.is_finished() => t.await.ok().flatten(),
+            Some(t) => {
+                t.abort();
+                None
+            }
+            None => None,
+        };
         if let Some(token) = fleet_token {
             // Hand the streams over: the last checkpoints first, then the token goes, and the
             // new owners take the samples since from the publishers' caches.
@@ -465,7 +480,7 @@ async fn start_fleet(
     let zerr = anyhow::Error::from_boxed;
     let store = Arc::new(CheckpointStore::default());
     lock(receiver).fleet = Some(FleetState {
-        membership: Membership::new(&me),
+        membership: Membership::joining(&me),
         session: session.clone(),
         runtime: tokio::runtime::Handle::current(),
         checkpoints: store.clone(),
@@ -477,12 +492,6 @@ async fn start_fleet(
         reconnected: None,
         last_cut: None,
     });
-    let token = session
-        .liveliness()
-        .declare_token(keys.daemon_token(&me))
-        .await
-        .map_err(zerr)
-        .context("cannot declare the daemon's liveliness token")?;
     let update = {
         let rx = receiver.clone();
         move |zid: &str, alive: bool| {
@@ -613,11 +622,45 @@ async fn start_fleet(
             .with_context(|| format!("cannot subscribe to {key}"))?;
         subscribers.push(sub);
     }
-    let n = lock(receiver)
+    // Alone (or the whole fleet starting at once): the token at once, and this daemon takes
+    // every stream as it comes. Into a running fleet: the token only once the samples kept of
+    // the streams it will own reach a span, so that each takeover starts from them, fitted, at
+    // the owner's hand-over, instead of from a cache get of the publisher's after it.
+    let others = lock(receiver)
         .fleet
         .as_ref()
-        .map_or(1, |f| f.membership.members.len());
-    info!(zid = %me, members = n, "fleet mode: token {}", keys.daemon_token(&me));
+        .map_or(0, |f| f.membership.others());
+    let token_key = keys.daemon_token(&me);
+    let token = if others == 0 || fc.join_wait.is_zero() {
+        let token = session
+            .liveliness()
+            .declare_token(token_key.clone())
+            .await
+            .map_err(zerr)
+            .context("cannot declare the daemon's liveliness token")?;
+        lock(receiver).join(Instant::now());
+        info!(zid = %me, members = others + 1, "fleet mode: token {token_key}");
+        tokio::spawn(async move { Some(token) })
+    } else {
+        lock(receiver)
+            .registry
+            .fleet
+            .joining
+            .store(true, std::sync::atomic::Ordering::Relaxed);
+        info!(
+            zid = %me,
+            others,
+            "fleet mode: joining a running fleet; the token waits until the samples kept of \
+             this daemon's future streams reach a span (at most {:?})",
+            fc.join_wait
+        );
+        tokio::spawn(join_when_ready(
+            session.clone(),
+            token_key,
+            Arc::downgrade(receiver),
+            fc.join_wait,
+        ))
+    };
     // A daemon that loses every link is cut off, not alone: the others take its streams, and
     // it takes its share back, from their checkpoints, when the link is back.
     let link_watch = {
@@ -651,6 +694,53 @@ async fn start_fleet(
         store,
         subscribers,
     })
+}
+
+/// The hold of a daemon that found a fleet running: every [`LINK_POLL`], whether each stream it
+/// will own has a span of kept samples; then (or after `join_wait`, or at once if the others
+/// all left) the token is declared and the daemon joins. The token, None if it could not be
+/// declared.
+async fn join_when_ready(
+    session: zenoh::Session,
+    token_key: String,
+    receiver: std::sync::Weak<Mutex<Receiver>>,
+    join_wait: Duration,
+) -> Option<zenoh::liveliness::LivelinessToken> {
+    let start = Instant::now();
+    let seen = loop {
+        tokio::time::sleep(LINK_POLL).await;
+        let seen = lock(&*receiver.upgrade()?).join_readiness();
+        // Samples of every stream come at 1 Hz at least: after JOIN_LOOK each has been seen.
+        let all_kept = start.elapsed() >= JOIN_LOOK && seen.ready == seen.streams;
+        if seen.others == 0 || all_kept || start.elapsed() >= join_wait {
+            break seen;
+        }
+    };
+    let token = match session.liveliness().declare_token(token_key.clone()).await {
+        Ok(t) => t,
+        Err(e) => {
+            error!("cannot declare the daemon's liveliness token {token_key}: {e}");
+            return None;
+        }
+    };
+    lock(&*receiver.upgrade()?).join(Instant::now());
+    let held_s = start.elapsed().as_secs_f64();
+    if seen.ready < seen.streams {
+        warn!(
+            held_s,
+            streams = seen.streams,
+            kept = seen.ready,
+            "joined the fleet before a span of every future stream was kept: the rest start \
+             from the publishers' caches"
+        );
+    } else {
+        info!(
+            held_s,
+            streams = seen.streams,
+            "joined the fleet: token {token_key}"
+        );
+    }
+    Some(token)
 }
 
 /// Answers gets on `<prefix>/*/checkpoint` from the replica of every stream's latest checkpoint.

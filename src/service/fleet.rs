@@ -64,10 +64,12 @@ pub fn owner<'m>(stream: &str, members: &'m [String]) -> Option<&'m str> {
 pub struct Membership {
     /// This daemon's Zenoh id.
     pub me: String,
-    /// The live daemons' ids, sorted, this one included.
+    /// The live daemons' ids, sorted, this one included once it joined.
     pub members: Vec<String>,
     /// Times the set changed.
     pub changes: u64,
+    /// Whether this daemon is a member (its token declared); until then it owns nothing.
+    pub joined: bool,
     /// When the set last fell from three or more members to fewer.
     left_full: Option<std::time::Instant>,
 }
@@ -78,19 +80,56 @@ pub const COLLAPSE_WITHIN: Duration = Duration::from_millis(100);
 impl Membership {
     /// A fleet of one: this daemon.
     pub fn new(me: &str) -> Membership {
+        let mut m = Membership::joining(me);
+        m.join();
+        m
+    }
+
+    /// A daemon that watches the set but is not in it yet: it owns nothing, and keeps the
+    /// samples of every stream until it [`join`](Membership::join)s.
+    pub fn joining(me: &str) -> Membership {
         Membership {
             me: me.to_string(),
-            members: vec![me.to_string()],
+            members: vec![],
             changes: 0,
+            joined: false,
             left_full: None,
         }
+    }
+
+    /// This daemon enters the set (its token is declared); whether the set changed.
+    pub fn join(&mut self) -> bool {
+        self.joined = true;
+        match self.members.binary_search(&self.me) {
+            Ok(_) => false,
+            Err(i) => {
+                self.members.insert(i, self.me.clone());
+                true
+            }
+        }
+    }
+
+    /// Whether this daemon will own `stream` once it joined the present set.
+    pub fn will_own(&self, stream: &str) -> bool {
+        if self.joined {
+            return self.owns(stream);
+        }
+        let mut with_me = self.members.clone();
+        with_me.push(self.me.clone());
+        owner(stream, &with_me) == Some(self.me.as_str())
+    }
+
+    /// The other live daemons.
+    pub fn others(&self) -> usize {
+        self.members.iter().filter(|m| **m != self.me).count()
     }
 
     /// Whether every other member left at once (within [`COLLAPSE_WITHIN`] of `now`, from
     /// three or more): this daemon's session lost its link rather than the others all died.
     /// A fleet of two cannot tell the one from the other.
     pub fn collapsed(&self, now: std::time::Instant) -> bool {
-        self.members.len() == 1
+        self.joined
+            && self.members.len() == 1
             && self
                 .left_full
                 .is_some_and(|t| now.saturating_duration_since(t) < COLLAPSE_WITHIN)
@@ -102,8 +141,11 @@ impl Membership {
     }
 
     /// Adds (`alive`) or removes a member at `now`; whether the set changed. This daemon stays
-    /// in it.
+    /// in it once joined, and enters it only by [`join`](Membership::join).
     pub fn update(&mut self, zid: &str, alive: bool, now: std::time::Instant) -> bool {
+        if zid == self.me {
+            return false;
+        }
         let before = self.members.len();
         let pos = self.members.binary_search_by(|m| m.as_str().cmp(zid));
         let changed = match (alive, pos) {
@@ -177,6 +219,8 @@ pub struct Recovered {
     /// The stream's learnt baseline was fetched from the fleet (the estimator is made anew
     /// with it).
     pub baseline: bool,
+    /// The samples came from the publishers' caches (else from those this daemon kept).
+    pub from_cache: bool,
 }
 
 /// The baseline a sample of `<prefix>/<stream>/baseline` carries (a put or a reply), when it
@@ -280,6 +324,7 @@ pub async fn recover(
         fetch: Duration::ZERO,
         queued: Duration::ZERO,
         baseline: false,
+        from_cache: true,
     }
 }
 
@@ -419,6 +464,29 @@ mod tests {
         assert!(
             !m.collapsed(now),
             "one departure from two is not a collapse"
+        );
+    }
+
+    #[test]
+    fn a_joining_daemon_owns_nothing_until_it_joins() {
+        let now = std::time::Instant::now();
+        let mut m = Membership::joining("b");
+        assert!(m.update("a", true, now));
+        assert!(!m.update("b", true, now), "only join() adds this daemon");
+        assert_eq!((m.members.clone(), m.others()), (vec!["a".to_string()], 1));
+        let streams: Vec<String> = (0..200).map(|i| format!("robot-{i}")).collect();
+        assert!(streams.iter().all(|s| !m.owns(s)));
+        let mine: Vec<&String> = streams.iter().filter(|s| m.will_own(s)).collect();
+        // Rendezvous over {a, b}: about half, and exactly those owned after the join.
+        assert!((70..=130).contains(&mine.len()), "{}", mine.len());
+        assert!(m.join());
+        assert!(!m.join());
+        assert_eq!(m.members, ["a", "b"]);
+        let owned: Vec<&String> = streams.iter().filter(|s| m.owns(s)).collect();
+        assert_eq!(owned, mine);
+        assert_eq!(
+            m.changes, 1,
+            "the join is not counted as a change of the others"
         );
     }
 

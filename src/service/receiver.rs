@@ -44,6 +44,21 @@ const LEAVE_GRACE: Duration = Duration::from_millis(300);
 /// checkpoint ends it: the others hand the stream back only once they see this daemon again.
 const REJOIN_GRACE: Duration = Duration::from_millis(1500);
 
+/// Samples beyond a span that a joining daemon keeps of each of its future streams before it
+/// joins: the old owner's final checkpoint may come a sample or two after the last one kept.
+pub const JOIN_MARGIN: usize = 5;
+
+/// Where a joining daemon stands ([`Receiver::join_readiness`]).
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub(super) struct JoinReadiness {
+    /// The other live daemons.
+    pub(super) others: usize,
+    /// Streams this daemon will own once it joins, of those it has seen.
+    pub(super) streams: usize,
+    /// Of those, the ones of which it kept a span and the margin.
+    pub(super) ready: usize,
+}
+
 /// Minimum interval between two rejection warnings of one stream.
 const LOG_INTERVAL: Duration = Duration::from_secs(1);
 
@@ -380,20 +395,25 @@ impl Receiver {
         }
         // The samples this daemon kept while another owned the stream spare the publisher's
         // cache when they reach back past the checkpoint by a whole span of the first fit:
-        // nothing after it is missing, and the first estimate is fitted.
+        // nothing after it is missing, and the first estimate is fitted. Which checkpoint that
+        // is shows after the grace below (a hand-over's final one may still be on its way).
         let est = &self.config.estimator;
         let span = est.window + est.lead_in_len();
-        let checkpoint_t = f.checkpoints.get(id).map(|c| c.t);
-        let ring = self.others.remove(id).filter(|r| {
-            let Some(c) = checkpoint_t else { return false };
-            let before = r
+        let ring = self.others.remove(id).map(|r| {
+            let times: Vec<f64> = r
                 .measurements
                 .iter()
                 .filter_map(|p| self.parse_payload(Kind::Measurement, p).ok())
-                .take_while(|p| p.t() <= c)
-                .count();
-            before >= span
+                .map(|p| p.t())
+                .collect();
+            (r, times)
         });
+        // The stream's last owner still a member: a hand-over under way (it saw this daemon
+        // join), whose final checkpoint is worth a longer wait than a vanished owner's.
+        let handing_over = f
+            .checkpoints
+            .get(id)
+            .is_some_and(|c| !c.handed_over && f.membership.members.contains(&c.owner));
         let (session, store, timeout) =
             (f.session.clone(), f.checkpoints.clone(), f.recover_timeout);
         let (receiver, prefix, id) = (
@@ -442,8 +462,13 @@ impl Receiver {
             // it is still ours then. A clean hand-over's final checkpoint may come just after
             // the token went (Zenoh sends declarations ahead of data): it ends the wait at once.
             // Just after a cut, the others hand the stream back only once they see this daemon
-            // again: a longer wait, which their final checkpoint ends.
-            let grace = if rejoining { REJOIN_GRACE } else { LEAVE_GRACE };
+            // again, and after this daemon joined, the owner, still a member, hands it over once
+            // it sees the new token: a longer wait, which their final checkpoint ends.
+            let grace = if rejoining || handing_over {
+                REJOIN_GRACE
+            } else {
+                LEAVE_GRACE
+            };
             if store.get(&id).is_some_and(|c| !c.handed_over) {
                 while started.elapsed() < grace && store.get(&id).is_some_and(|c| !c.handed_over) {
                     tokio::time::sleep(Duration::from_millis(10)).await;
@@ -453,8 +478,13 @@ impl Receiver {
                     return;
                 }
             }
-            if let Some(ring) = ring {
-                let checkpoint = store.get(&id);
+            let checkpoint = store.get(&id);
+            let reaches_back = |times: &[f64]| {
+                checkpoint
+                    .as_ref()
+                    .is_some_and(|c| times.iter().take_while(|t| **t <= c.t).count() >= span)
+            };
+            if let Some((ring, _)) = ring.filter(|(_, times)| reaches_back(times)) {
                 let wanted = baseline_wanted.filter(|_| checkpoint.is_some());
                 finish(Recovered {
                     checkpoint,
@@ -464,6 +494,7 @@ impl Receiver {
                     fetch: Duration::ZERO,
                     queued: started.elapsed(),
                     baseline: take_baseline(&session, &prefix, &id, timeout, wanted).await,
+                    from_cache: false,
                 });
                 return;
             }
@@ -587,10 +618,17 @@ impl Receiver {
             .fleet
             .takeovers
             .fetch_add(1, Ordering::Relaxed);
-        self.registry
-            .fleet
-            .recovered_samples
-            .fetch_add(cached, Ordering::Relaxed);
+        if rec.from_cache {
+            self.registry
+                .fleet
+                .recovered_samples
+                .fetch_add(cached, Ordering::Relaxed);
+        } else if cached > 0 {
+            self.registry
+                .fleet
+                .kept_takeovers
+                .fetch_add(1, Ordering::Relaxed);
+        }
         let (mut last_in, mut last_meas) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
         for p in samples {
             let last = match &p {
@@ -735,6 +773,37 @@ impl Receiver {
             if !self.streams.contains_key(id) && self.create(id, now) {
                 self.start_recovery(id);
             }
+        }
+    }
+
+    /// Before this daemon joins: of the streams it will own in the present set (those whose
+    /// samples it has seen), how many it has kept a span and [`JOIN_MARGIN`] of, and of how many.
+    pub(super) fn join_readiness(&self) -> JoinReadiness {
+        let Some(f) = &self.fleet else {
+            return JoinReadiness::default();
+        };
+        let est = &self.config.estimator;
+        let need = est.window + est.lead_in_len() + JOIN_MARGIN;
+        let mut r = JoinReadiness {
+            others: f.membership.others(),
+            ..JoinReadiness::default()
+        };
+        for (id, ring) in &self.others {
+            if f.membership.will_own(id) {
+                r.streams += 1;
+                r.ready += (ring.measurements.len() >= need) as usize;
+            }
+        }
+        r
+    }
+
+    /// This daemon enters the fleet (its token was just declared): the streams it owns in the
+    /// set are taken over, from the samples it kept where they reach back far enough.
+    pub(super) fn join(&mut self, now: Instant) {
+        let joined = self.fleet.as_mut().is_some_and(|f| f.membership.join());
+        self.registry.fleet.joining.store(false, Ordering::Relaxed);
+        if joined {
+            self.membership_changed(now);
         }
     }
 

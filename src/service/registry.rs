@@ -40,6 +40,8 @@ pub(super) struct FleetCounters {
     pub(super) takeovers: AtomicU64,
     /// Samples fetched from the publishers' caches at takeovers.
     pub(super) recovered_samples: AtomicU64,
+    /// Takeovers started from the samples kept here, without a cache get.
+    pub(super) kept_takeovers: AtomicU64,
     /// Streams given away to another daemon.
     pub(super) handed_over: AtomicU64,
     /// Takeovers whose cache gets timed out.
@@ -48,6 +50,8 @@ pub(super) struct FleetCounters {
     pub(super) cuts: AtomicU64,
     /// Streams found estimated by another daemon meanwhile (a higher epoch), taken over again.
     pub(super) superseded: AtomicU64,
+    /// The daemon holds its token back while it keeps the samples of its future streams.
+    pub(super) joining: std::sync::atomic::AtomicBool,
 }
 
 impl FleetCounters {
@@ -64,6 +68,8 @@ impl FleetCounters {
             recover_timeouts: self.recover_timeouts.load(Ordering::Relaxed),
             cuts: self.cuts.load(Ordering::Relaxed),
             superseded: self.superseded.load(Ordering::Relaxed),
+            joining: self.joining.load(Ordering::Relaxed),
+            kept_takeovers: self.kept_takeovers.load(Ordering::Relaxed),
         })
     }
 }

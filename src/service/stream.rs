@@ -172,6 +172,13 @@ pub struct FleetStatus {
     /// epoch) and took over again.
     #[serde(default)]
     pub superseded: u64,
+    /// Not a member yet: the daemon found a fleet running and holds its token back until the
+    /// samples it keeps of the streams it will own reach a span (`fleet.join_wait_ms` at most).
+    #[serde(default)]
+    pub joining: bool,
+    /// Takeovers started from the samples this daemon kept of the stream (no cache get).
+    #[serde(default)]
+    pub kept_takeovers: u64,
 }
 
 /// The answer to `<prefix>/status`: the daemon as a whole.
