@@ -42,10 +42,11 @@
 //! latency from an estimate's `put` to its arrival in each push channel. `--client`: the
 //! dashboard in Zenoh client mode, connecting to this process.
 //!
-//! `fleet [--daemons 1,2,3] [--streams 200,300,…] [--kills 10] [--every 6]`: the capacity run (staggered)
+//! `fleet [--daemons 1,2,3] [--streams 200,300,…] [--kills 10] [--every 6] [--peers]`: the capacity run (staggered)
 //! against a fleet of N `kfml serve --fleet`, clients of a zenohd router (`KFML_ZENOHD`, else
 //! where `.ci/run` installs it) with `config/fleet-zenohd.json5`, the publisher a client with
-//! its AdvancedPublisher cache (200); every K of the list runs. Then 3 daemons and 300 streams
+//! its AdvancedPublisher cache (200); every K of the list runs. `--peers`: the daemons, the
+//! publisher and this process as peers connected to every daemon, no router. Then 3 daemons and 300 streams
 //! with a SIGKILL every 6 s (`--every`; the killed daemon restarted at once): the takeover time of every
 //! stream of every kill, from the kill to its first estimate by another daemon, and the
 //! measurements left without an estimate.
@@ -412,6 +413,10 @@ enum Setup {
     /// `n` `kfml serve --fleet`, clients of a zenohd router, as are the publisher (with its
     /// AdvancedPublisher cache) and this process.
     Fleet(usize),
+    /// `n` `kfml serve --fleet` as peers, each listening on its own port and connected to the
+    /// others; the publisher (with its cache) and this process peers connected to every daemon:
+    /// no router between the robots and the daemons.
+    PeerFleet(usize),
 }
 
 /// The zenohd of the fleet runs: `KFML_ZENOHD`, else where `.ci/run` installs it.
@@ -503,6 +508,7 @@ async fn wait_fleet(session: &zenoh::Session, n: usize) -> Vec<String> {
 async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setup: Setup) -> Round {
     let port = free_local_port().unwrap();
     let own = free_local_port().unwrap();
+    let mut peer_ports: Vec<u16> = vec![];
     let (mut daemons, router, session) = match setup {
         Setup::Single => {
             let d = spawn_daemon(port, k + 16);
@@ -520,6 +526,35 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
             // restart (`STARTUP_FETCH`).
             tokio::time::sleep(kfml::service::receiver::STARTUP_FETCH).await;
             (ds, Some(router), session)
+        }
+        Setup::PeerFleet(n) => {
+            let ports: Vec<u16> = (0..n).map(|_| free_local_port().unwrap()).collect();
+            let zenoh = repo("config/fleet-zenoh.json5").display().to_string();
+            let ds: Vec<Child> = (0..n)
+                .map(|i| {
+                    let mut args = vec![
+                        "--fleet".to_string(),
+                        "--zenoh-config".into(),
+                        zenoh.clone(),
+                        "-m".into(),
+                        "peer".into(),
+                        "-l".into(),
+                        format!("tcp/127.0.0.1:{}", ports[i]),
+                    ];
+                    for p in &ports[..i] {
+                        args.extend(["-e".into(), format!("tcp/127.0.0.1:{p}")]);
+                    }
+                    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+                    spawn_serve(&args, k + 16)
+                })
+                .collect();
+            let mut cfg = ZenohArgs::loopback(None, None);
+            cfg.connect = ports.iter().map(|p| format!("tcp/127.0.0.1:{p}")).collect();
+            let session = zenoh::open(cfg.to_config().unwrap()).await.unwrap();
+            wait_fleet(&session, n).await;
+            tokio::time::sleep(kfml::service::receiver::STARTUP_FETCH).await;
+            peer_ports = ports;
+            (ds, None, session)
         }
     };
     type Seen = HashMap<(String, u64), Instant>;
@@ -574,7 +609,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
     let cpu0 = cpu_all(&daemons);
     let router_cpu0 = router.as_ref().map_or(0.0, |r| cpu_seconds(r.id()));
     let started = Instant::now();
-    let fleet = matches!(setup, Setup::Fleet(_));
+    let fleet = matches!(setup, Setup::Fleet(_) | Setup::PeerFleet(_));
     // Plain publishers, as before the fleet's caches (`KFML_E2E_SIM_CACHE=200` measures the
     // AdvancedPublisher cache and miss detection too); a fleet needs the cache (200).
     let cache = std::env::var("KFML_E2E_SIM_CACHE")
@@ -586,11 +621,18 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
         .args(["--streams", &k.to_string(), "--speed", "1", "--no-truth"])
         .args(stagger.then_some("--stagger"))
         .args(["--cache", &cache])
-        .args(["-e", &format!("tcp/127.0.0.1:{port}")])
-        .args(if fleet {
-            vec!["-m", "client"]
+        .args(if peer_ports.is_empty() {
+            vec!["-e".to_string(), format!("tcp/127.0.0.1:{port}")]
         } else {
-            vec!["-e", &direct]
+            peer_ports
+                .iter()
+                .flat_map(|p| ["-e".to_string(), format!("tcp/127.0.0.1:{p}")])
+                .collect()
+        })
+        .args(match setup {
+            Setup::Fleet(_) => vec!["-m", "client"],
+            Setup::PeerFleet(_) => vec![],
+            Setup::Single => vec!["-e", &direct],
         })
         .arg("--no-multicast-scouting")
         .env("RUST_LOG", "warn")
@@ -725,6 +767,10 @@ async fn capacity(ks: &[usize], seconds: f64, stagger: bool, setup: Setup) {
             Setup::Single => String::new(),
             Setup::Fleet(n) => format!(
                 " of a fleet of {n} daemon{} (clients of zenohd; daemon CPU and RSS summed)",
+                if n > 1 { "s" } else { "" }
+            ),
+            Setup::PeerFleet(n) => format!(
+                " of a fleet of {n} daemon{} (peers, no router; daemon CPU and RSS summed)",
                 if n > 1 { "s" } else { "" }
             ),
         },
@@ -865,8 +911,14 @@ fn main() {
                             .collect()
                     })
                     .unwrap_or_else(|| vec![200, 300, 400, 500, 600]);
+                let peers = args.iter().any(|a| a == "--peers");
                 for n in daemons {
-                    capacity(&ks, seconds.unwrap_or(15.0), true, Setup::Fleet(n)).await;
+                    let setup = if peers {
+                        Setup::PeerFleet(n)
+                    } else {
+                        Setup::Fleet(n)
+                    };
+                    capacity(&ks, seconds.unwrap_or(15.0), true, setup).await;
                 }
                 let kills = flag("--kills").map_or(10, |s| s.parse().expect("--kills N"));
                 let every = flag("--every").map_or(6.0, |s| s.parse().expect("--every S"));
