@@ -548,7 +548,9 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
                     spawn_serve(&args, k + 16)
                 })
                 .collect();
-            let mut cfg = ZenohArgs::loopback(None, None);
+            // Listening too: the publisher connects here, so that the measurements reach this
+            // process (peers do not forward them).
+            let mut cfg = ZenohArgs::loopback(Some(own), None);
             cfg.connect = ports.iter().map(|p| format!("tcp/127.0.0.1:{p}")).collect();
             let session = zenoh::open(cfg.to_config().unwrap()).await.unwrap();
             wait_fleet(&session, n).await;
@@ -631,8 +633,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
         })
         .args(match setup {
             Setup::Fleet(_) => vec!["-m", "client"],
-            Setup::PeerFleet(_) => vec![],
-            Setup::Single => vec!["-e", &direct],
+            Setup::PeerFleet(_) | Setup::Single => vec!["-e", &direct],
         })
         .arg("--no-multicast-scouting")
         .env("RUST_LOG", "warn")
