@@ -114,9 +114,12 @@ impl Membership {
         if self.joined {
             return self.owns(stream);
         }
-        let mut with_me = self.members.clone();
-        with_me.push(self.me.clone());
-        owner(stream, &with_me) == Some(self.me.as_str())
+        // [`owner`] over the members and this daemon, without making that set.
+        let mine = weight(&self.me, stream);
+        self.members.iter().all(|m| {
+            let w = weight(m, stream);
+            w < mine || (w == mine && self.me < *m)
+        })
     }
 
     /// The other live daemons.
@@ -472,20 +475,21 @@ mod tests {
         let now = std::time::Instant::now();
         let mut m = Membership::joining("b");
         assert!(m.update("a", true, now));
+        assert!(m.update("c", true, now));
         assert!(!m.update("b", true, now), "only join() adds this daemon");
-        assert_eq!((m.members.clone(), m.others()), (vec!["a".to_string()], 1));
-        let streams: Vec<String> = (0..200).map(|i| format!("robot-{i}")).collect();
+        assert_eq!(m.others(), 2);
+        let streams: Vec<String> = (0..300).map(|i| format!("robot-{i}")).collect();
         assert!(streams.iter().all(|s| !m.owns(s)));
         let mine: Vec<&String> = streams.iter().filter(|s| m.will_own(s)).collect();
-        // Rendezvous over {a, b}: about half, and exactly those owned after the join.
+        // Rendezvous over {a, b, c}: about a third, and exactly those owned after the join.
         assert!((70..=130).contains(&mine.len()), "{}", mine.len());
         assert!(m.join());
         assert!(!m.join());
-        assert_eq!(m.members, ["a", "b"]);
+        assert_eq!(m.members, ["a", "b", "c"]);
         let owned: Vec<&String> = streams.iter().filter(|s| m.owns(s)).collect();
         assert_eq!(owned, mine);
         assert_eq!(
-            m.changes, 1,
+            m.changes, 2,
             "the join is not counted as a change of the others"
         );
     }
