@@ -405,6 +405,26 @@ impl Round {
     }
 }
 
+/// The children of a round (daemons, router), killed when it ends, also by a panic: a daemon
+/// left running holds the bench's output open, and a shell pipe on it would wait for good.
+struct Children(Vec<Child>);
+
+impl std::ops::Deref for Children {
+    type Target = Vec<Child>;
+    fn deref(&self) -> &Vec<Child> {
+        &self.0
+    }
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
 /// Where a capacity run's daemons are.
 #[derive(Clone, Copy, PartialEq)]
 enum Setup {
@@ -509,7 +529,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
     let port = free_local_port().unwrap();
     let own = free_local_port().unwrap();
     let mut peer_ports: Vec<u16> = vec![];
-    let (mut daemons, router, session) = match setup {
+    let (daemons, router, session) = match setup {
         Setup::Single => {
             let d = spawn_daemon(port, k + 16);
             let session = open(port, Some(own)).await;
@@ -608,8 +628,11 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
         sim.display()
     );
     let cpu_all = |ds: &[Child]| ds.iter().map(|d| cpu_seconds(d.id())).sum::<f64>();
+    // Killed at the end of the round, or by a panic before it.
+    let daemons = Children(daemons);
+    let router = Children(router.into_iter().collect());
     let cpu0 = cpu_all(&daemons);
-    let router_cpu0 = router.as_ref().map_or(0.0, |r| cpu_seconds(r.id()));
+    let router_cpu0 = router.first().map_or(0.0, |r| cpu_seconds(r.id()));
     let started = Instant::now();
     let fleet = matches!(setup, Setup::Fleet(_) | Setup::PeerFleet(_));
     // Plain publishers, as before the fleet's caches (`KFML_E2E_SIM_CACHE=200` measures the
@@ -655,7 +678,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
     tokio::time::sleep(Duration::from_secs(2)).await;
     let wall = started.elapsed().as_secs_f64();
     let daemon_cpu = (cpu_all(&daemons) - cpu0) / wall;
-    if let Some(r) = &router {
+    if let Some(r) = router.first() {
         println!(
             "  K = {k}: zenohd CPU {:.0} %",
             100.0 * (cpu_seconds(r.id()) - router_cpu0) / wall
@@ -725,14 +748,8 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
             est.len()
         );
     }
-    for d in daemons.iter_mut() {
-        let _ = d.kill();
-        let _ = d.wait();
-    }
-    if let Some(mut r) = router {
-        let _ = r.kill();
-        let _ = r.wait();
-    }
+    drop(daemons);
+    drop(router);
     let fault_t = scenario_fault_time(scen);
     let sampled: std::collections::BTreeSet<&String> = meas.keys().map(|(s, _)| s).collect();
     let named = named.lock().unwrap();
