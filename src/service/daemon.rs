@@ -632,21 +632,10 @@ async fn start_fleet(
         .map_or(0, |f| f.membership.others());
     let token_key = keys.daemon_token(&me);
     let token = if others == 0 || fc.join_wait.is_zero() {
-        let token = session
-            .liveliness()
-            .declare_token(token_key.clone())
-            .await
-            .map_err(zerr)
-            .context("cannot declare the daemon's liveliness token")?;
-        lock(receiver).join(Instant::now());
+        let token = declare_and_join(session, &token_key, receiver).await?;
         info!(zid = %me, members = others + 1, "fleet mode: token {token_key}");
         tokio::spawn(async move { Some(token) })
     } else {
-        lock(receiver)
-            .registry
-            .fleet
-            .joining
-            .store(true, std::sync::atomic::Ordering::Relaxed);
         info!(
             zid = %me,
             others,
@@ -696,6 +685,23 @@ async fn start_fleet(
     })
 }
 
+/// Declares this daemon's liveliness token and enters the fleet: the streams it owns in the
+/// set are taken over.
+async fn declare_and_join(
+    session: &zenoh::Session,
+    token_key: &str,
+    receiver: &Mutex<Receiver>,
+) -> Result<zenoh::liveliness::LivelinessToken> {
+    let token = session
+        .liveliness()
+        .declare_token(token_key.to_string())
+        .await
+        .map_err(anyhow::Error::from_boxed)
+        .with_context(|| format!("cannot declare the daemon's liveliness token {token_key}"))?;
+    lock(receiver).join(Instant::now());
+    Ok(token)
+}
+
 /// The hold of a daemon that found a fleet running: every [`LINK_POLL`], whether each stream it
 /// will own has a span of kept samples; then (or after `join_wait`, or at once if the others
 /// all left) the token is declared and the daemon joins. The token, None if it could not be
@@ -716,14 +722,13 @@ async fn join_when_ready(
             break seen;
         }
     };
-    let token = match session.liveliness().declare_token(token_key.clone()).await {
+    let token = match declare_and_join(&session, &token_key, &*receiver.upgrade()?).await {
         Ok(t) => t,
         Err(e) => {
-            error!("cannot declare the daemon's liveliness token {token_key}: {e}");
+            error!("{e:#}");
             return None;
         }
     };
-    lock(&*receiver.upgrade()?).join(Instant::now());
     let held_s = start.elapsed().as_secs_f64();
     if seen.ready < seen.streams {
         warn!(

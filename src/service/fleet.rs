@@ -48,9 +48,9 @@ pub fn weight(member: &str, stream: &str) -> u64 {
 
 /// The owner of `stream` among `members` (highest rendezvous weight, ties to the smaller id);
 /// none when there are no members.
-pub fn owner<'m>(stream: &str, members: &'m [String]) -> Option<&'m str> {
+pub fn owner<'m>(stream: &str, members: impl IntoIterator<Item = &'m String>) -> Option<&'m str> {
     members
-        .iter()
+        .into_iter()
         .max_by(|a, b| {
             weight(a, stream)
                 .cmp(&weight(b, stream))
@@ -114,12 +114,8 @@ impl Membership {
         if self.joined {
             return self.owns(stream);
         }
-        // [`owner`] over the members and this daemon, without making that set.
-        let mine = weight(&self.me, stream);
-        self.members.iter().all(|m| {
-            let w = weight(m, stream);
-            w < mine || (w == mine && self.me < *m)
-        })
+        let with_me = self.members.iter().chain(std::iter::once(&self.me));
+        owner(stream, with_me) == Some(self.me.as_str())
     }
 
     /// The other live daemons.
@@ -450,7 +446,7 @@ mod tests {
             .map(|i| owner(&format!("s{i}"), &m).unwrap().to_string())
             .collect();
         assert_eq!(a, b);
-        assert_eq!(owner("s", &[]), None);
+        assert_eq!(owner("s", &[] as &[String]), None);
     }
 
     #[test]

@@ -397,8 +397,7 @@ impl Receiver {
         // cache when they reach back past the checkpoint by a whole span of the first fit:
         // nothing after it is missing, and the first estimate is fitted. Which checkpoint that
         // is shows after the grace below (a hand-over's final one may still be on its way).
-        let est = &self.config.estimator;
-        let span = est.window + est.lead_in_len();
+        let span = self.config.estimator.span_len();
         let ring = self.others.remove(id).map(|r| {
             let times: Vec<f64> = r
                 .measurements
@@ -546,7 +545,7 @@ impl Receiver {
             .fleet
             .as_ref()
             .map_or(0, |f| f.checkpoint_every as usize);
-        est.window + est.lead_in_len() + 2 * every + 30
+        est.span_len() + 2 * every + 30
     }
 
     /// Whether stream `id` is still this daemon's (after a takeover's grace); if not, the
@@ -697,6 +696,7 @@ impl Receiver {
             .cloned()
             .collect();
         let (members, changes, cut) = (f.membership.members.clone(), f.membership.changes, f.cut);
+        let joining = !f.membership.joined;
         for id in &lost {
             self.give_up(id, now, true);
         }
@@ -711,6 +711,10 @@ impl Receiver {
         }
         let n = members.len();
         *lock(&self.registry.fleet.members) = members;
+        self.registry
+            .fleet
+            .joining
+            .store(joining, Ordering::Relaxed);
         self.registry
             .fleet
             .changes
@@ -782,8 +786,7 @@ impl Receiver {
         let Some(f) = &self.fleet else {
             return JoinReadiness::default();
         };
-        let est = &self.config.estimator;
-        let need = est.window + est.lead_in_len() + JOIN_MARGIN;
+        let need = self.config.estimator.span_len() + JOIN_MARGIN;
         let mut r = JoinReadiness {
             others: f.membership.others(),
             ..JoinReadiness::default()
@@ -800,9 +803,7 @@ impl Receiver {
     /// This daemon enters the fleet (its token was just declared): the streams it owns in the
     /// set are taken over, from the samples it kept where they reach back far enough.
     pub(super) fn join(&mut self, now: Instant) {
-        let joined = self.fleet.as_mut().is_some_and(|f| f.membership.join());
-        self.registry.fleet.joining.store(false, Ordering::Relaxed);
-        if joined {
+        if self.fleet.as_mut().is_some_and(|f| f.membership.join()) {
             self.membership_changed(now);
         }
     }

@@ -50,7 +50,8 @@ pub(super) struct FleetCounters {
     pub(super) cuts: AtomicU64,
     /// Streams found estimated by another daemon meanwhile (a higher epoch), taken over again.
     pub(super) superseded: AtomicU64,
-    /// The daemon holds its token back while it keeps the samples of its future streams.
+    /// The daemon holds its token back while it keeps the samples of its future streams (the
+    /// membership's `!joined`, mirrored with `members` at every change).
     pub(super) joining: std::sync::atomic::AtomicBool,
 }
 

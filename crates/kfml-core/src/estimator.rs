@@ -142,6 +142,11 @@ impl EstimatorConfig {
         }
     }
 
+    /// Samples of a window's filter span: the lead-in and the window N.
+    pub fn span_len(&self) -> usize {
+        self.lead_in_len() + self.window
+    }
+
     /// A decision with `detect`'s settings over `k` parameters for this config's windows: the
     /// threshold rule's history is the window N (derived here only, never set by hand).
     pub fn detector(&self, detect: DetectConfig, k: usize) -> Detector {
@@ -367,7 +372,7 @@ impl Estimator {
             p_hat: model.initial(),
             std: vec![None; k],
             inv_hessian_z: None,
-            buffer: VecDeque::with_capacity(cfg.window + cfg.lead_in_len() + 2),
+            buffer: VecDeque::with_capacity(cfg.span_len() + 2),
             seq: 0,
             fault: FaultStatus {
                 deviating: vec![false; k],
