@@ -55,6 +55,10 @@
 //! `KFML_E2E_DAEMON_ARGS="--search-defer-ms 20"`), `KFML_E2E_DAEMON_LOG` sets their `RUST_LOG`
 //! (`warn` by default; `warn,kfml::service::receiver=info` logs every takeover).
 
+/// The integration tests' helpers: the bench plays case a at other lengths as they do.
+#[path = "../tests/it/common.rs"]
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -172,19 +176,6 @@ fn scenario_fault_time(path: &Path) -> f64 {
         .expect("the scenario has a fault")
 }
 
-/// Case a with the duration set to `seconds`, written next to the target dir.
-fn scenario_file(seconds: f64) -> PathBuf {
-    let text = std::fs::read_to_string(repo("config/scenarios/case-a.json")).unwrap();
-    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    v["duration"] = serde_json::json!(seconds);
-    v["model"] = serde_json::json!(repo("config/models/robot-joint.json"));
-    let dir = std::env::temp_dir().join(format!("kfml-e2e-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("case-a.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
-    path
-}
-
 /// Fields of an estimate this bench needs, parsed without the rest.
 #[derive(serde::Deserialize)]
 struct EstimateHead {
@@ -287,7 +278,7 @@ async fn latency(seconds: f64, floor: bool) {
         "robot-joint.json",
     )
     .unwrap();
-    let scen_path = scenario_file(seconds);
+    let scen_path = common::case_a_lasting(seconds);
     let scenario =
         Scenario::from_json(&std::fs::read_to_string(&scen_path).unwrap(), "case-a").unwrap();
     let data = simulate(&model, &scenario, 1).unwrap();
@@ -778,7 +769,7 @@ async fn capacity_round(k: usize, seconds: f64, scen: &Path, stagger: bool, setu
 }
 
 async fn capacity(ks: &[usize], seconds: f64, stagger: bool, setup: Setup) {
-    let scen = scenario_file(seconds);
+    let scen = common::case_a_lasting(seconds);
     println!(
         "capacity{}: case a, {seconds} s per stream at 10 Hz{}; held = nothing lost or skipped and p99 ≤ 20 ms",
         match setup {
@@ -987,7 +978,7 @@ struct Step {
 /// Case a's estimates over `seconds` (one stream, seed 1) as payload templates.
 fn synthetic_steps(seconds: f64) -> Vec<Step> {
     const MARK: &str = "STREAM-ID-MARK";
-    let (sc, model) = kfml_io::files::load_scenario(&scenario_file(seconds)).unwrap();
+    let (sc, model) = kfml_io::files::load_scenario(&common::case_a_lasting(seconds)).unwrap();
     let data = simulate(&model, &sc, 1).unwrap();
     let cfg = kfml::config::ConfigFile::load(&repo("config/kfml.json"))
         .unwrap()
@@ -1293,7 +1284,7 @@ struct OwnedHead {
 async fn fleet_kills(kills: usize, every: f64) {
     const STREAMS: usize = 300;
     let seconds = 10.0 + every * kills as f64;
-    let scen = scenario_file(seconds);
+    let scen = common::case_a_lasting(seconds);
     let port = free_local_port().unwrap();
     let mut router = spawn_router(port).await;
     let mut daemons: Vec<Child> = (0..3)

@@ -103,17 +103,6 @@ async fn watch_estimates(
     (sub, got)
 }
 
-/// Case a's scenario (the fault at 10 s) lasting `seconds` of data, as a file.
-fn case_a(seconds: f64) -> PathBuf {
-    let text = std::fs::read_to_string(repo("config/scenarios/case-a.json")).unwrap();
-    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    v["duration"] = serde_json::json!(seconds);
-    v["model"] = serde_json::json!(repo("config/models/robot-joint.json"));
-    let path = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("fleet-case-a-{seconds}.json"));
-    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
-    path
-}
-
 /// The samples per stream of a run of `seconds` of data at 10 Hz.
 fn samples(seconds: f64) -> usize {
     (seconds * 10.0).round() as usize + 1
@@ -129,7 +118,7 @@ async fn start_run(
 ) -> (std::process::Child, Instant) {
     let sim = Command::new(sim_publisher_bin())
         .arg("--scenario")
-        .arg(case_a(seconds))
+        .arg(case_a_lasting(seconds))
         .args([
             "--streams",
             &STREAMS.to_string(),

@@ -23,6 +23,20 @@ pub fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
+/// Case a's scenario (`config/scenarios/case-a.json`, its fault at 10 s) lasting `seconds` of
+/// data, written to a file of this process (the tests' and the e2e bench's runs of other
+/// lengths).
+pub fn case_a_lasting(seconds: f64) -> PathBuf {
+    let text = std::fs::read_to_string(repo("config/scenarios/case-a.json")).unwrap();
+    let mut v: Value = serde_json::from_str(&text).unwrap();
+    v["duration"] = serde_json::json!(seconds);
+    v["model"] = serde_json::json!(repo("config/models/robot-joint.json"));
+    let path = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("case-a-{seconds}s-{}.json", std::process::id()));
+    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    path
+}
+
 /// A free port on 127.0.0.1.
 pub fn free_port() -> u16 {
     free_local_port().expect("a free port")
