@@ -16,6 +16,7 @@ use tracing::{debug, error, info, warn};
 use crate::config::ServeConfig;
 
 use super::baselines::{serve_baselines, serve_relearn, BaselineStore};
+use super::declared::Declarer;
 use super::digest::{DigestBuffer, DigestPublisher};
 use super::fleet::{self, CheckpointStore, Membership};
 use super::pool::FitPool;
@@ -179,6 +180,11 @@ impl Daemon {
             baselines: baselines.clone(),
             fleet: None,
             others: HashMap::new(),
+            declarer: Some(Declarer::start(
+                session.clone(),
+                &prefix,
+                config.fleet.is_some(),
+            )),
         }));
         let fleet = match &config.fleet {
             Some(fc) => Some(start_fleet(&session, &prefix, fc, &receiver).await?),

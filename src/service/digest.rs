@@ -171,13 +171,27 @@ impl DigestPublisher {
         let thread = std::thread::Builder::new()
             .name("kfml-digest".into())
             .spawn(move || {
+                // A declared publisher: its route is kept by every session and router on the
+                // way (see the stream sink's).
+                let publisher = session
+                    .declare_publisher(key.clone())
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .congestion_control(CongestionControl::Block)
+                    .wait();
+                let publisher = match publisher {
+                    Ok(p) => p,
+                    Err(e) => {
+                        warn!("cannot declare the digest's publisher on {key}: {e}");
+                        return;
+                    }
+                };
                 let mut seq = 0;
                 let mut since = Instant::now();
                 loop {
                     let go_on = b.wait(since, period);
                     since = Instant::now();
                     for d in b.take(&mut seq) {
-                        publish(&session, &key, &d);
+                        publish(&publisher, &d);
                     }
                     if !go_on {
                         return;
@@ -211,7 +225,7 @@ impl Drop for DigestPublisher {
     }
 }
 
-fn publish(session: &zenoh::Session, key: &str, digest: &Digest) {
+fn publish(publisher: &zenoh::pubsub::Publisher<'_>, digest: &Digest) {
     let json = match serde_json::to_vec(digest) {
         Ok(j) => j,
         Err(e) => {
@@ -219,13 +233,8 @@ fn publish(session: &zenoh::Session, key: &str, digest: &Digest) {
             return;
         }
     };
-    if let Err(e) = session
-        .put(key, json)
-        .encoding(Encoding::APPLICATION_JSON)
-        .congestion_control(CongestionControl::Block)
-        .wait()
-    {
-        warn!("publishing the digest on {key}: {e}");
+    if let Err(e) = publisher.put(json).wait() {
+        warn!("publishing the digest on {}: {e}", publisher.key_expr());
     }
 }
 

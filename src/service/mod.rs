@@ -44,6 +44,7 @@
 
 pub mod baselines;
 pub mod daemon;
+mod declared;
 pub mod digest;
 pub mod fleet;
 pub mod intake;

@@ -21,6 +21,7 @@ use kfml_core::wire::BaselineStatus;
 use kfml_core::wire::{Checkpoint, InputSample, MeasurementSample};
 
 use super::baselines::BaselineStore;
+use super::declared::Declarer;
 use super::fleet::{
     fetch_baseline, fetch_checkpoint, recover, CheckpointStore, Membership, Recovered, Ring,
 };
@@ -188,6 +189,9 @@ pub(super) struct Receiver {
     /// Fleet mode: the recent samples of the streams other daemons own (at most
     /// `max_streams` streams).
     pub(super) others: HashMap<String, Ring>,
+    /// Declares the input and measurement keys of every stream kept here (owned or another's),
+    /// so that Zenoh routes their samples from a cached route.
+    pub(super) declarer: Option<Declarer>,
 }
 
 /// A sample as it arrived: a JSON payload, or a ROS 2 message's part for one stream.
@@ -267,6 +271,11 @@ impl Receiver {
             }
         };
         self.handle_in(id, kind, Incoming::Zenoh(sample), key, now);
+        if let Some(d) = &mut self.declarer {
+            if self.streams.contains_key(id) || self.others.contains_key(id) {
+                d.ensure(id, kind, sample);
+            }
+        }
     }
 
     /// A JointState on the `topic`-th `ros2.joint_states` topic: one measurement (with its
@@ -1188,6 +1197,10 @@ impl Receiver {
                 debug!(stream = %id, "stream evicted (idle)");
             }
             registry.remove(id);
+        }
+        if let Some(d) = &mut self.declarer {
+            let (streams, others) = (&self.streams, &self.others);
+            d.retain(|id| streams.contains_key(id) || others.contains_key(id));
         }
         self.registry
             .evicted_streams

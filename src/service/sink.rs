@@ -9,6 +9,7 @@ use std::sync::{Arc, Mutex};
 use anyhow::{Context, Result};
 use zenoh::bytes::Encoding;
 use zenoh::key_expr::KeyExpr;
+use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
@@ -36,11 +37,13 @@ impl<T: OutputSink<Error = anyhow::Error> + Send> StreamSink for T {}
 /// `CongestionControl::Block`. With a [`DigestBuffer`], every estimate also goes into the
 /// daemon's digest; with a [`DiagnosticsBoard`], onto the ROS 2 diagnostics.
 ///
-/// Through `Session::put`, not declared publishers: a declared publisher declares its key
-/// expression, i.e. adds an entry to Zenoh's routing tables, and every sample that arrives on
-/// an undeclared key is matched against all entries. With two per stream, a flood of new
-/// stream ids cost O(streams) per sample (measured: 20 000 refused samples took 3.1 s at 1024
-/// streams, 0.15 s at 1 stream); with plain puts the tables do not grow with the streams.
+/// Each key through a publisher declared on its first use (`estimate` at once, `checkpoint` in
+/// fleet mode, `fault` and `baseline` when there is one), undeclared when the stream's sink
+/// goes: a put on a key that no session declared anything for has its route computed anew in
+/// every session and router it crosses, by matching it against every stream's entry in the
+/// routing tables (which the robot-side publishers' declarations fill anyway); a declared
+/// publisher makes each of them keep a resource for the key and reuse its route (see
+/// [`super::declared`] for the receiving side).
 #[derive(Clone)]
 pub struct ZenohSink {
     session: zenoh::Session,
@@ -84,10 +87,10 @@ impl Sink for ZenohSink {
     fn open(&self, stream: &str) -> Result<Box<dyn StreamSink>> {
         Ok(Box::new(ZenohStreamSink {
             session: self.session.clone(),
-            estimate: self.key(stream, "estimate")?,
-            fault: self.key(stream, "fault")?,
-            baseline: self.key(stream, "baseline")?,
-            checkpoint: self.key(stream, "checkpoint")?,
+            estimate: Output::new(self.key(stream, "estimate")?),
+            fault: Output::new(self.key(stream, "fault")?),
+            baseline: Output::new(self.key(stream, "baseline")?),
+            checkpoint: Output::new(self.key(stream, "checkpoint")?),
             estimate_len: 0,
             digest: self.digest.clone(),
             diagnostics: self.diagnostics.clone(),
@@ -95,12 +98,45 @@ impl Sink for ZenohSink {
     }
 }
 
+/// One output key of a stream and its publisher, declared on the first put.
+struct Output {
+    key: KeyExpr<'static>,
+    publisher: Option<Publisher<'static>>,
+}
+
+impl Output {
+    fn new(key: KeyExpr<'static>) -> Output {
+        Output {
+            key,
+            publisher: None,
+        }
+    }
+
+    fn put(&mut self, session: &zenoh::Session, json: Vec<u8>) -> Result<()> {
+        if self.publisher.is_none() {
+            let p = session
+                .declare_publisher(self.key.clone())
+                .encoding(Encoding::APPLICATION_JSON)
+                .congestion_control(CongestionControl::Block)
+                .wait()
+                .map_err(anyhow::Error::from_boxed)
+                .with_context(|| format!("cannot declare a publisher on {}", self.key))?;
+            self.publisher = Some(p);
+        }
+        let p = self.publisher.as_ref().expect("declared above");
+        p.put(json)
+            .wait()
+            .map_err(anyhow::Error::from_boxed)
+            .with_context(|| format!("publishing on {}", self.key))
+    }
+}
+
 struct ZenohStreamSink {
     session: zenoh::Session,
-    estimate: KeyExpr<'static>,
-    fault: KeyExpr<'static>,
-    baseline: KeyExpr<'static>,
-    checkpoint: KeyExpr<'static>,
+    estimate: Output,
+    fault: Output,
+    baseline: Output,
+    checkpoint: Output,
     /// Length of the last estimate's JSON: the next one is written into a buffer of about that
     /// size at once (≈ 3.5 kB with the smoothed window; grown by doubling it was copied 6 times).
     estimate_len: usize,
@@ -108,15 +144,37 @@ struct ZenohStreamSink {
     diagnostics: Option<Arc<DiagnosticsBoard>>,
 }
 
-impl ZenohStreamSink {
-    fn put(&self, key: &KeyExpr<'static>, json: Vec<u8>) -> Result<()> {
-        self.session
-            .put(key, json)
-            .encoding(Encoding::APPLICATION_JSON)
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(anyhow::Error::from_boxed)
-            .with_context(|| format!("publishing on {key}"))
+impl Drop for ZenohStreamSink {
+    /// Undeclares the stream's publishers: on a Tokio runtime (an eviction; a Zenoh callback,
+    /// where an undeclaration would wait for the routing tables its caller holds) by a task,
+    /// else at once.
+    fn drop(&mut self) {
+        let publishers: Vec<Publisher<'static>> = [
+            &mut self.estimate,
+            &mut self.fault,
+            &mut self.baseline,
+            &mut self.checkpoint,
+        ]
+        .into_iter()
+        .filter_map(|o| o.publisher.take())
+        .collect();
+        if publishers.is_empty() {
+            return;
+        }
+        match tokio::runtime::Handle::try_current() {
+            Ok(rt) => {
+                rt.spawn(async move {
+                    for p in publishers {
+                        let _ = p.undeclare().await;
+                    }
+                });
+            }
+            Err(_) => {
+                for p in publishers {
+                    let _ = p.undeclare().wait();
+                }
+            }
+        }
     }
 }
 
@@ -128,7 +186,7 @@ impl OutputSink for ZenohStreamSink {
         let mut json = Vec::with_capacity(self.estimate_len + self.estimate_len / 8 + 64);
         serde_json::to_writer(&mut json, estimate)?;
         self.estimate_len = json.len();
-        self.put(&self.estimate, json)?;
+        self.estimate.put(&self.session, json)?;
         if let Some(d) = &self.digest {
             d.push(&estimate.stream, estimate);
         }
@@ -140,7 +198,7 @@ impl OutputSink for ZenohStreamSink {
 
     fn fault(&mut self, event: &FaultEvent) -> Result<()> {
         let json = serde_json::to_vec(event)?;
-        self.put(&self.fault, json)?;
+        self.fault.put(&self.session, json)?;
         if let Some(d) = &self.digest {
             d.fault_changed();
         }
@@ -152,12 +210,12 @@ impl OutputSink for ZenohStreamSink {
 
     fn baseline(&mut self, baseline: &Baseline) -> Result<()> {
         let json = serde_json::to_vec(baseline)?;
-        self.put(&self.baseline, json)
+        self.baseline.put(&self.session, json)
     }
 
     fn checkpoint(&mut self, checkpoint: &Checkpoint) -> Result<()> {
         let json = serde_json::to_vec(checkpoint)?;
-        self.put(&self.checkpoint, json)
+        self.checkpoint.put(&self.session, json)
     }
 }
 
