@@ -108,6 +108,33 @@ pub enum OnTimeReset {
     Restart,
 }
 
+/// Whether the daemon declares each stream's keys to Zenoh (see the README's "Routing from
+/// declared keys").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeclareKeys {
+    /// Declared when the daemon is a Zenoh client (behind a router) or in fleet mode: there the
+    /// routes of undeclared keys are computed for every sample; a peer reached by plain
+    /// publishers has its samples' routes cached already and keeps the memory.
+    #[default]
+    Auto,
+    /// Always declared (e.g. a peer daemon fed by AdvancedPublishers).
+    Always,
+    /// Never declared.
+    Never,
+}
+
+fn parse_declare_keys(s: &str) -> Result<DeclareKeys, String> {
+    match s {
+        "auto" => Ok(DeclareKeys::Auto),
+        "always" => Ok(DeclareKeys::Always),
+        "never" => Ok(DeclareKeys::Never),
+        _ => Err(format!(
+            "unknown declare_keys {s:?} (expected auto, always or never)"
+        )),
+    }
+}
+
 /// Which input a measurement at t_k waits for before it is processed (SPEC §4 pairing rule).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -155,6 +182,8 @@ pub struct ConfigFile {
     pub on_time_reset: Option<OnTimeReset>,
     /// Backward jump of `t` (s) beyond which `on_time_reset` applies.
     pub time_reset_s: Option<f64>,
+    /// Whether each stream's keys are declared to Zenoh.
+    pub declare_keys: Option<DeclareKeys>,
     /// CPU wake-up latency request, µs (none by default).
     pub cpu_latency_us: Option<u32>,
     /// Zenoh config file, relative to the config file's directory.
@@ -280,6 +309,9 @@ pub struct ServeArgs {
     /// Backward jump of t (seconds) beyond which --on-time-reset applies.
     #[arg(long)]
     pub time_reset_s: Option<f64>,
+    /// Declare each stream's keys to Zenoh: auto (as a client or in fleet mode), always, never.
+    #[arg(long, value_parser = parse_declare_keys)]
+    pub declare_keys: Option<DeclareKeys>,
     /// Keep the CPUs' wake-up from idle within this many µs while serving (Linux PM QoS,
     /// /dev/cpu_dma_latency, root needed): lower latency at low rates, idle CPUs poll.
     #[arg(long, value_name = "US")]
@@ -356,6 +388,8 @@ pub struct ServeConfig {
     pub on_time_reset: OnTimeReset,
     /// Backward jump of `t` (s) beyond which `on_time_reset` applies.
     pub time_reset_s: f64,
+    /// Whether each stream's keys are declared to Zenoh.
+    pub declare_keys: DeclareKeys,
     /// CPU wake-up latency request held while serving, µs (None: no request).
     pub cpu_latency_us: Option<u32>,
     /// Folder of the streams' baselines (None: not stored).
@@ -374,6 +408,22 @@ pub fn cores() -> usize {
 }
 
 impl ServeConfig {
+    /// Whether this daemon declares each stream's keys: `declare_keys`, with `auto` resolved
+    /// by the Zenoh mode (client) and fleet mode.
+    pub fn declares_keys(&self) -> bool {
+        match self.declare_keys {
+            DeclareKeys::Always => true,
+            DeclareKeys::Never => false,
+            DeclareKeys::Auto => {
+                self.fleet.is_some()
+                    || self
+                        .zenoh
+                        .get_json("mode")
+                        .is_ok_and(|m| m.trim_matches('"') == "client")
+            }
+        }
+    }
+
     /// Defaults for `model`, with the given Zenoh config.
     pub fn new(model: Arc<Model>, zenoh: zenoh::Config) -> ServeConfig {
         ServeConfig {
@@ -392,6 +442,7 @@ impl ServeConfig {
             drain_timeout: Duration::from_millis(DEFAULT_DRAIN_TIMEOUT_MS),
             idle_timeout: Some(Duration::from_millis(DEFAULT_IDLE_TIMEOUT_MS)),
             on_time_reset: OnTimeReset::default(),
+            declare_keys: DeclareKeys::default(),
             time_reset_s: DEFAULT_TIME_RESET_S,
             cpu_latency_us: None,
             baseline_dir: None,
@@ -477,6 +528,9 @@ impl ServeConfig {
         }
         if let Some(v) = args.time_reset_s.or(file.time_reset_s) {
             c.time_reset_s = v;
+        }
+        if let Some(v) = args.declare_keys.or(file.declare_keys) {
+            c.declare_keys = v;
         }
         if let Some(v) = args.cpu_latency_us.or(file.cpu_latency_us) {
             c.cpu_latency_us = Some(v);
@@ -570,6 +624,32 @@ mod tests {
         use clap::Parser;
         let argv = std::iter::once("serve").chain(flags.iter().copied());
         Cmd::try_parse_from(argv).unwrap().serve
+    }
+
+    /// `declare_keys: auto` declares as a Zenoh client and in fleet mode, not as a peer;
+    /// `always` and `never` override it.
+    #[test]
+    fn declare_keys_auto_follows_the_zenoh_mode_and_the_fleet() {
+        let cfg = repo("config/kfml.json");
+        let declares = |flags: &[&str]| {
+            let mut all = vec!["-c", cfg.as_str()];
+            all.extend_from_slice(flags);
+            ServeConfig::from_args(&args(&all)).unwrap().declares_keys()
+        };
+        assert!(!declares(&[]));
+        assert!(declares(&["-m", "client", "-e", "tcp/127.0.0.1:7447"]));
+        assert!(declares(&["--fleet"]));
+        assert!(declares(&["--declare-keys", "always"]));
+        assert!(!declares(&[
+            "-m",
+            "client",
+            "-e",
+            "tcp/127.0.0.1:7447",
+            "--declare-keys",
+            "never"
+        ]));
+        let bad = <Cmd as clap::Parser>::try_parse_from(["serve", "--declare-keys", "sometimes"]);
+        assert!(bad.is_err());
     }
 
     #[test]

@@ -104,6 +104,9 @@ impl Daemon {
             .map_err(anyhow::Error::from_boxed)
             .context("cannot open the Zenoh session")?;
         let mut sink = ZenohSink::new(session.clone(), &config.prefix);
+        if !config.declares_keys() {
+            sink = sink.undeclared();
+        }
         let digest = config.digest.map(|period| {
             let zid = session.zid().to_string();
             let model = &config.model;
@@ -180,11 +183,9 @@ impl Daemon {
             baselines: baselines.clone(),
             fleet: None,
             others: HashMap::new(),
-            declarer: Some(Declarer::start(
-                session.clone(),
-                &prefix,
-                config.fleet.is_some(),
-            )),
+            declarer: config
+                .declares_keys()
+                .then(|| Declarer::start(session.clone(), &prefix, config.fleet.is_some())),
         }));
         let fleet = match &config.fleet {
             Some(fc) => Some(start_fleet(&session, &prefix, fc, &receiver).await?),

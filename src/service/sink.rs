@@ -48,6 +48,8 @@ impl<T: OutputSink<Error = anyhow::Error> + Send> StreamSink for T {}
 pub struct ZenohSink {
     session: zenoh::Session,
     prefix: String,
+    /// Whether the output keys get declared publishers (else plain puts).
+    declare: bool,
     digest: Option<Arc<DigestBuffer>>,
     diagnostics: Option<Arc<DiagnosticsBoard>>,
 }
@@ -58,9 +60,16 @@ impl ZenohSink {
         ZenohSink {
             session,
             prefix: prefix.to_string(),
+            declare: true,
             digest: None,
             diagnostics: None,
         }
+    }
+
+    /// Plain `Session::put`s instead of declared publishers (`declare_keys` off).
+    pub fn undeclared(mut self) -> ZenohSink {
+        self.declare = false;
+        self
     }
 
     /// Also keeps every stream's latest estimate on `board`, for `/diagnostics`.
@@ -87,10 +96,10 @@ impl Sink for ZenohSink {
     fn open(&self, stream: &str) -> Result<Box<dyn StreamSink>> {
         Ok(Box::new(ZenohStreamSink {
             session: self.session.clone(),
-            estimate: Output::new(self.key(stream, "estimate")?),
-            fault: Output::new(self.key(stream, "fault")?),
-            baseline: Output::new(self.key(stream, "baseline")?),
-            checkpoint: Output::new(self.key(stream, "checkpoint")?),
+            estimate: Output::new(self.key(stream, "estimate")?, self.declare),
+            fault: Output::new(self.key(stream, "fault")?, self.declare),
+            baseline: Output::new(self.key(stream, "baseline")?, self.declare),
+            checkpoint: Output::new(self.key(stream, "checkpoint")?, self.declare),
             estimate_len: 0,
             digest: self.digest.clone(),
             diagnostics: self.diagnostics.clone(),
@@ -98,21 +107,32 @@ impl Sink for ZenohSink {
     }
 }
 
-/// One output key of a stream and its publisher, declared on the first put.
+/// One output key of a stream and its publisher, declared on the first put (with `declare`).
 struct Output {
     key: KeyExpr<'static>,
+    declare: bool,
     publisher: Option<Publisher<'static>>,
 }
 
 impl Output {
-    fn new(key: KeyExpr<'static>) -> Output {
+    fn new(key: KeyExpr<'static>, declare: bool) -> Output {
         Output {
             key,
+            declare,
             publisher: None,
         }
     }
 
     fn put(&mut self, session: &zenoh::Session, json: Vec<u8>) -> Result<()> {
+        if !self.declare {
+            return session
+                .put(&self.key, json)
+                .encoding(Encoding::APPLICATION_JSON)
+                .congestion_control(CongestionControl::Block)
+                .wait()
+                .map_err(anyhow::Error::from_boxed)
+                .with_context(|| format!("publishing on {}", self.key));
+        }
         if self.publisher.is_none() {
             let p = session
                 .declare_publisher(self.key.clone())

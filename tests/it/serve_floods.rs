@@ -10,10 +10,9 @@ use kfml_io::files::load_scenario;
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 
-/// Peak resident set of the daemon after the id flood, MB (the README quotes the figure): the
-/// 1024 streams' state with their declared Zenoh keys (≈ 20 kB each), and what queues while the
-/// daemon routes the refused samples.
-const RSS_LIMIT_MB: f64 = 128.0;
+/// Peak resident set of the daemon after the id flood, MB (the README quotes the figure; the
+/// daemon is a peer, so it declares no stream keys, see `declare_keys`).
+const RSS_LIMIT_MB: f64 = 100.0;
 
 /// The floods run one at a time: each measures the daemon alone on the machine's cores.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
