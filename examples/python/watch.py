@@ -164,10 +164,15 @@ def main(argv=None):
     with zenoh.open(zenoh_config(args)) as session:
         est_sub = session.declare_subscriber(f"{base}/estimate", watch.on_estimate)
         flt_sub = session.declare_subscriber(f"{base}/fault", watch.on_fault)
-        # A query to the daemon after the declarations: once it is answered (or times out) the
-        # daemon has seen the subscriptions, so nothing it publishes from now on is missed.
-        for _ in session.get(f"{args.prefix}/watch-py-ready/status", timeout=2.0):
-            pass
+        # A query to the daemon after the declarations: once it is answered (its status
+        # queryable replies, with an error for this stream it does not know) the daemon has seen
+        # the subscriptions, so nothing it publishes from now on is missed. Asked again until a
+        # reply comes: a peer whose link is not up yet gets none (up to 30 s, then goes on).
+        ready_by = time.monotonic() + 30.0
+        while time.monotonic() < ready_by:
+            if list(session.get(f"{args.prefix}/watch-py-ready/status", timeout=2.0)):
+                break
+            time.sleep(0.1)
         print(f"watching {base}/estimate and {base}/fault", file=sys.stderr, flush=True)
         deadline = None if args.timeout is None else time.monotonic() + args.timeout
         while not watch.done.is_set():
