@@ -58,16 +58,24 @@ impl Declarer {
         }
     }
 
-    /// Declares stream `id`'s keys unless they are already, and the heartbeat key of the
-    /// AdvancedPublisher that sent `sample` (`<key>/@adv/pub/<zid>/<eid>/_`, which its
-    /// sample-miss detection puts on) when it is a new one.
-    pub(super) fn ensure(&mut self, id: &str, kind: Kind, sample: &Sample) {
+    /// Declares stream `id`'s keys unless they are already (and only if `kept`: the receiver
+    /// keeps the stream, i.e. it was not refused), and the heartbeat key of the AdvancedPublisher
+    /// that sent `sample` (`<key>/@adv/pub/<zid>/<eid>/_`, which its sample-miss detection puts
+    /// on) when it is a new one. One map lookup per sample once the stream is declared.
+    pub(super) fn ensure(
+        &mut self,
+        id: &str,
+        kind: Kind,
+        sample: &Sample,
+        kept: impl FnOnce() -> bool,
+    ) {
         let sources = match self.declared.get_mut(id) {
             Some(s) => s,
-            None => {
+            None if kept() => {
                 let _ = self.tx.send(Op::Declare(id.to_string()));
                 self.declared.entry(id.to_string()).or_default()
             }
+            None => return,
         };
         let Some(source) = sample.source_info().map(|s| *s.source_id()) else {
             return;
@@ -142,11 +150,10 @@ async fn run(
             }
             Op::Heartbeat(id, slot, key) => {
                 let new = declare(&session, &id, key).await;
-                let old = held.entry(id.clone()).or_default().heartbeats[slot].take();
-                if let Some(k) = old {
-                    let _ = session.undeclare(k).await;
+                let beat = &mut held.entry(id).or_default().heartbeats[slot];
+                if let Some(old) = std::mem::replace(beat, new) {
+                    let _ = session.undeclare(old).await;
                 }
-                held.entry(id).or_default().heartbeats[slot] = new;
             }
             Op::Undeclare(id) => {
                 let h = held.remove(&id).unwrap_or_default();
@@ -164,6 +171,7 @@ async fn run(
 mod tests {
     use std::time::Duration;
 
+    use kfml_io::zenoh_args::{free_local_port, ZenohArgs};
     use zenoh::Wait;
     use zenoh_ext::{AdvancedPublisherBuilderExt, CacheConfig, MissDetectionConfig};
 
@@ -173,14 +181,8 @@ mod tests {
     /// puts its heartbeats on (seen by a subscriber on `<key>/@adv/pub/**`).
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn the_heartbeat_key_is_the_advanced_publishers() {
-        let mut config = zenoh::Config::default();
-        for (k, v) in [
-            ("scouting/multicast/enabled", "false"),
-            ("listen/endpoints", "[]"),
-            ("connect/endpoints", "[]"),
-        ] {
-            config.insert_json5(k, v).unwrap();
-        }
+        let port = free_local_port().unwrap();
+        let config = ZenohArgs::loopback(Some(port), None).to_config().unwrap();
         let session = zenoh::open(config).await.unwrap();
         let key = "kfml-declared-test/r1/measurement";
         let samples = session.declare_subscriber(key).await.unwrap();

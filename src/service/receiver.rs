@@ -189,8 +189,9 @@ pub(super) struct Receiver {
     /// Fleet mode: the recent samples of the streams other daemons own (at most
     /// `max_streams` streams).
     pub(super) others: HashMap<String, Ring>,
-    /// Declares the input and measurement keys of every stream kept here (owned or another's),
-    /// so that Zenoh routes their samples from a cached route.
+    /// Declares the received keys of every stream kept here (owned or another's: input,
+    /// measurement, heartbeats, checkpoint), so that Zenoh routes them from a cached route
+    /// (None: `declare_keys` off).
     pub(super) declarer: Option<Declarer>,
 }
 
@@ -272,9 +273,10 @@ impl Receiver {
         };
         self.handle_in(id, kind, Incoming::Zenoh(sample), key, now);
         if let Some(d) = &mut self.declarer {
-            if self.streams.contains_key(id) || self.others.contains_key(id) {
-                d.ensure(id, kind, sample);
-            }
+            let (streams, others) = (&self.streams, &self.others);
+            d.ensure(id, kind, sample, || {
+                streams.contains_key(id) || others.contains_key(id)
+            });
         }
     }
 
